@@ -7,8 +7,16 @@ mask, unseen objects) with every variant and scores it with the BOP19 errors (pr
 * methods: ``waldo``, ``sam6d``, ``vit-ransac`` (and any other ``tasks.methods`` name);
 * K in {1, 2, 4, 8, 16} coarse hypotheses and N in {1, 2, 4, 8} refinement steps (waldo weights);
 * dense sampling dynamic vs uniform (waldo weights);
-* the sam6d-trained network (no occlusion-focused augmentations) run with WALDO's inference
-  switches, which separates what training adds from what the inference extensions add.
+* pose ranking: the K refined hypotheses ranked by the dense confidence instead of the preset's
+  Eq. 3 fit (``pipeline.pose_ranking``);
+* with vs without augmentation: the waldo network trained without the occlusion-focused
+  augmentations (``waldo_noaug`` weights, ``waldo-bench train --preset waldo --augment sam6d``)
+  under waldo's inference, and the sam6d-trained network run with WALDO's inference switches,
+  which separates what training adds from what the inference extensions add.
+
+A variant's ``weights_of`` names whose weights it runs: a ``--weights`` key, else the shipped
+``waldo/weights/<name>.pt`` (``-`` read as ``_``); a variant whose weights exist nowhere is
+skipped with a warning.
 
 Ablations run on the first ``--ablation-per-decile`` images of every decile to bound the cost;
 the methods on all of them. Results go to a JSON file and a markdown table.
@@ -17,6 +25,7 @@ the methods on all of them. Results go to a JSON file and a markdown table.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -25,7 +34,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Variant", "default_variants", "run_ablation", "markdown"]
+__all__ = ["Variant", "default_variants", "run_ablation", "markdown", "write_results", "record_evaluation"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -49,6 +60,13 @@ def default_variants(methods: tuple[str, ...] = ("waldo", "sam6d", "vit-ransac")
     for n in (1, 4, 8):
         out.append(Variant(f"waldo N={n}", "waldo", (("pipeline.refine_steps", n),), group="N"))
     out.append(Variant("waldo uniform sampling", "waldo", (("pipeline.sampling", "uniform"),), group="sampling"))
+    from waldo.config import preset
+
+    other = "confidence" if preset("waldo").pipeline.pose_ranking == "fit" else "fit"
+    out.append(Variant(f"waldo ranked by {other}", "waldo", (("pipeline.pose_ranking", other),), group="ranking"))
+    out.append(
+        Variant("waldo net trained without occlusion augmentations", "waldo", weights_of="waldo-noaug", group="augmentation")
+    )
     out.append(
         Variant(
             "sam6d net + WALDO inference",
@@ -60,15 +78,27 @@ def default_variants(methods: tuple[str, ...] = ("waldo", "sam6d", "vit-ransac")
     return out
 
 
+def _weights_for(variant: Variant, weights: dict[str, str | None]) -> str | None:
+    """The checkpoint a variant runs; None = the method's own shipped weights."""
+    owner = variant.weights_of or variant.method
+    if owner in weights:
+        return weights[owner]
+    if owner == variant.method:
+        return None
+    from waldo.checkpoint import default_weights_path
+
+    return str(default_weights_path(owner.replace("-", "_")))
+
+
 def _estimator(variant: Variant, weights: dict[str, str | None], seed: int) -> Any:
     from tasks.methods import build_estimator
 
-    if variant.method in ("waldo", "sam6d") and variant.overrides:
+    if variant.method in ("waldo", "sam6d") and (variant.overrides or variant.weights_of):
         from waldo.config import preset
         from waldo.pipeline import WaldoEstimator
 
         config = preset(variant.method).replace(**dict(variant.overrides))
-        return WaldoEstimator(config, weights=weights.get(variant.weights_of or variant.method), seed=seed)
+        return WaldoEstimator(config, weights=_weights_for(variant, weights), seed=seed)
     return build_estimator(variant.method, weights=weights.get(variant.method), seed=seed)
 
 
@@ -94,6 +124,10 @@ def run_ablation(
     results = []
     for variant in variants:
         only = None if variant.group == "methods" else subset
+        path = _weights_for(variant, weights) if variant.weights_of else None
+        if path is not None and path != "random" and not Path(path).is_file():
+            log.warning("skipping %r: no weights at %s (pass --weights %s=PATH)", variant.name, path, variant.weights_of)
+            continue
         estimator = _estimator(variant, weights, seed)
         t0 = time.perf_counter()
         run = estimate_dataset(dataset, estimator, targets="occlusion", seed=seed, only_images=only, progress=progress,
@@ -139,3 +173,30 @@ def write_results(results: list[dict[str, Any]], json_path: Path, md_path: Path,
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(results, indent=2), encoding="utf-8")
     md_path.write_text(markdown(results, command), encoding="utf-8")
+
+
+def record_evaluation(
+    record_path: Path, results: list[dict[str, Any]], command: str, dataset_note: str, variants: tuple[str, ...] | None = None
+) -> None:
+    """Store the evaluation in a shipped weights record (``waldo/weights/<name>.json``,
+    under ``meta.evaluation``), replacing an older one; written atomically."""
+    from waldo.errors import WeightsError
+
+    try:
+        record = json.loads(record_path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise WeightsError(f"--record {record_path}: not a readable weights record ({exc})") from exc
+    if not isinstance(record, dict) or not isinstance(record.get("meta"), dict):
+        raise WeightsError(f"--record {record_path}: expected a weights record with a 'meta' section (waldo/weights/*.json)")
+    rows = [
+        {**{k: v for k, v in r.items() if k != "variant"}, "variant": r["variant"]["name"]}
+        for r in results
+        if variants is None or r["variant"]["name"] in variants
+    ]
+    record["meta"]["evaluation"] = {"dataset": dataset_note, "scoring": _SCORING_NOTE, "command": command, "results": rows}
+    tmp = record_path.with_name(record_path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=2), encoding="utf-8")
+    os.replace(tmp, record_path)
+
+
+_SCORING_NOTE = "BOP19 VSD/MSSD/MSPD, preset 'occlusion' (each image's controlled target); UAR = mean over deciles and metrics"

@@ -41,6 +41,7 @@ __all__ = [
 
 TokenLayout = Literal["separate", "shared"]
 Sampling = Literal["dynamic", "uniform"]
+PoseRanking = Literal["confidence", "fit"]
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,10 @@ class PipelineConfig:
     model_points: int = 4096  # model cloud size used per instance
     inlier_threshold: float = 0.1  # confidence: correspondence residual below this counts
     outlier_mask_prob: float = 0.5  # a point is foreground when P(bg) < this
+    # How the K refined hypotheses are ranked: "confidence" (the dense stage's inlier x foreground
+    # fraction, as the paper) or "fit" (Eq. 3 re-evaluated on the refined poses against the whole
+    # model cloud: independent of the token predictions an under-trained dense stage gets wrong).
+    pose_ranking: PoseRanking = "confidence"
 
 
 @dataclass(frozen=True)
@@ -209,6 +214,8 @@ def _validate(config: WaldoConfig) -> None:
     p, m = config.pipeline, config.matcher
     if p.sampling not in ("dynamic", "uniform"):
         raise WaldoError(f"pipeline.sampling={p.sampling!r}; expected 'dynamic' or 'uniform'")
+    if p.pose_ranking not in ("confidence", "fit"):
+        raise WaldoError(f"pipeline.pose_ranking={p.pose_ranking!r}; expected 'confidence' or 'fit'")
     if m.token_layout not in ("separate", "shared"):
         raise WaldoError(f"matcher.token_layout={m.token_layout!r}; expected 'separate' or 'shared'")
     if p.hypotheses < 1 or p.refine_steps < 1:

@@ -42,11 +42,17 @@ def token_probabilities(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tenso
 
 
 def eq3_scores(
-    R: torch.Tensor, t: torch.Tensor, pts_o: torch.Tensor, pts_m: torch.Tensor, fg_o: torch.Tensor | None = None
+    R: torch.Tensor,
+    t: torch.Tensor,
+    pts_o: torch.Tensor,
+    pts_m: torch.Tensor,
+    fg_o: torch.Tensor | None = None,
+    tree: cKDTree | None = None,
 ) -> torch.Tensor:
     """Eq. 3: s = N / sum_i min_j |R p_m_j + t - p_o_i| over the (foreground) observed coarse points.
 
-    R (H, 3, 3), t (H, 3), pts_o (No, 3), pts_m (Nm, 3), fg_o (No,) bool (None = all). Returns (H,).
+    R (H, 3, 3), t (H, 3), pts_o (No, 3), pts_m (Nm, 3), fg_o (No,) bool (None = all); ``tree``:
+    a prebuilt ``cKDTree`` of ``pts_m`` (built here when None). Returns (H,).
     (The paper prints R(p_m - t); p_obs = R p_m + t is the pose convention used everywhere here.)
     """
     if fg_o is not None and fg_o.any():
@@ -54,7 +60,8 @@ def eq3_scores(
     # distances are rigid-invariant: move the observed points into the model frame instead and
     # query one k-d tree of the model points (far cheaper than H dense distance matrices)
     in_model = ((pts_o[None] - t[:, None]) @ R).reshape(-1, 3)  # rows of R^T (p - t)
-    d, _ = cKDTree(pts_m.double().numpy()).query(in_model.double().numpy(), k=1)
+    tree = tree if tree is not None else cKDTree(pts_m.double().numpy())
+    d, _ = tree.query(in_model.double().numpy(), k=1)
     d = torch.as_tensor(d, dtype=R.dtype).view(len(R), -1)
     return pts_o.shape[0] / d.sum(dim=1).clamp_min(1e-9)
 

@@ -3,7 +3,8 @@
 observation -> points + crop -> backbone -> coarse matching (196 points per side, tokens) ->
 K hypotheses (Eq. 3) -> occlusion probabilities -> dense sampling (dynamic or uniform) ->
 dense matching of the K hypotheses as one batch -> weighted SVD -> N refinement steps ->
-estimates ranked by post-refinement confidence.
+estimates ranked by post-refinement confidence (``pipeline.pose_ranking="confidence"``) or by
+Eq. 3 re-evaluated on the refined poses (``"fit"``); ``PoseEstimate.score`` is that ranking key.
 
 The ``sam6d`` preset runs the same code with WALDO's extensions switched off. Model-side work
 (template backbone passes, model embeddings) is done once per object and cached in memory,
@@ -20,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from waldo.checkpoint import default_weights_path, load_checkpoint
 from waldo.config import WaldoConfig, preset
 from waldo.errors import WaldoError, WeightsError
-from waldo.hypotheses import coarse_hypotheses, pose_from_assignment
+from waldo.hypotheses import coarse_hypotheses, eq3_scores, pose_from_assignment
 from waldo.matching import (
     DenseSet,
     ModelCloud,
@@ -80,6 +82,7 @@ class PreparedModel:
     coarse_geo: torch.Tensor
     dense: DenseSet | None
     prep_time_s: float
+    tree: cKDTree  # of cloud.points, for the "fit" pose ranking
 
 
 def resolve_network(
@@ -156,7 +159,8 @@ class WaldoEstimator:
                 d_m = select_dense(cloud.points, None, self.config.matcher.dense_points, self.config, rng)
                 dense = dense_set(self.net, cloud.points[d_m], cloud.normals[d_m], emb[:, d_m], self.config, rng, dev)
         prepared = PreparedModel(
-            cloud=cloud, emb=emb, coarse_idx=coarse_idx, coarse_geo=coarse_geo, dense=dense, prep_time_s=time.perf_counter() - t0
+            cloud=cloud, emb=emb, coarse_idx=coarse_idx, coarse_geo=coarse_geo, dense=dense,
+            prep_time_s=time.perf_counter() - t0, tree=cKDTree(cloud.points.astype(np.float64)),
         )
         self._models[key] = prepared
         return prepared
@@ -260,6 +264,13 @@ class WaldoEstimator:
             timings[f"dense_step_{step + 1}"] = time.perf_counter() - t0
         if result is None:  # unreachable: the config validates refine_steps >= 1
             raise WaldoError("pipeline.refine_steps must be >= 1")
+        if p.pose_ranking == "fit":
+            # Eq. 3 on the refined poses: every observed point against the whole model cloud
+            ranking = eq3_scores(
+                R.float().cpu(), t.float().cpu(), torch.as_tensor(obs.points), torch.as_tensor(mdl.points), tree=prepared.tree
+            )
+        else:
+            ranking = result.confidence.float().cpu()
         timings["total"] = time.perf_counter() - t_start
         scale, centre = obs.radius_mm, obs.centroid_mm
         self.last_diagnostics = EstimateDiagnostics(
@@ -270,7 +281,7 @@ class WaldoEstimator:
                 for k in range(hyp.R.shape[0])
             ),
         )
-        order = torch.argsort(result.confidence, descending=True).tolist()
+        order = torch.argsort(ranking, descending=True).tolist()
         estimates = []
         for rank, k in enumerate(order):
             R_k = R[k].double().cpu().numpy()
@@ -279,7 +290,7 @@ class WaldoEstimator:
                 PoseEstimate(
                     R_cam_obj=R_k,
                     t_cam_obj_mm=t_k,
-                    score=float(result.confidence[k]),
+                    score=float(ranking[k]),
                     obj_id=observation.obj_id,
                     timings_s=dict(timings) if rank == 0 else {},
                 )

@@ -19,6 +19,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--weights", action="append", default=[], metavar="METHOD=PATH", help="checkpoint per method")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("results/ablation.json"), help="JSON results (markdown beside)")
+    p.add_argument(
+        "--record", action="append", type=Path, default=[], metavar="JSON",
+        help="also store the evaluation in this weights record (waldo/weights/<name>.json); repeatable",
+    )
+    p.add_argument("--dataset-note", default=None, help="how the dataset was made, for --record (default: its path)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=_run)
 
@@ -28,7 +33,14 @@ def _run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from tasks.ablation import Variant, default_variants, markdown, run_ablation, write_results
+    from tasks.ablation import (
+        Variant,
+        default_variants,
+        markdown,
+        record_evaluation,
+        run_ablation,
+        write_results,
+    )
     from tasks.methods import parse_methods, parse_weights
 
     torch.set_num_threads(2)
@@ -44,4 +56,7 @@ def _run(args: argparse.Namespace) -> int:
     write_results(results, args.out, md, command)
     print(markdown(results, command))
     print(f"written to {args.out} and {md}")
+    for record in args.record:
+        record_evaluation(record, results, command, args.dataset_note or str(args.dataset))
+        print(f"evaluation stored in {record}")
     return 0

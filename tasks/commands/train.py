@@ -1,14 +1,18 @@
 """``waldo-bench train``: train the WALDO / SAM-6D network on simulator scenes of training objects.
 
     waldo-bench train --preset waldo|sam6d --out DIR [--steps N] [--device cpu|cuda] [--resume]
-                      [--seed S] [--batch B] [--workers W] [--procedural N] [--ship]
+                      [--seed S] [--batch B] [--workers W] [--procedural N] [--threads T]
+                      [--augment waldo|sam6d|none] [--init-from CKPT] [--ship [--ship-name NAME]]
 
 Thin: build the training world (the object library's ``split="train"`` objects plus
 procedurally generated shapes, MuJoCo table scenes with random clutter and an occlusion band
 drawn evenly over the ten deciles), the configs, and hand over to ``waldo.train.loop.train``.
 ``--preset waldo`` trains with the occlusion-focused augmentations, ``sam6d`` without (see
-``waldo/train/README.md``). ``--ship`` copies the final network to ``waldo/weights/<preset>.pt``
-with its record ``<preset>.json`` beside it.
+``waldo/train/README.md``); ``--augment`` overrides the preset's augmentations (the waldo network
+with ``--augment sam6d`` is the augmentation ablation). ``--init-from`` forks a new run from
+another run's checkpoint (same network and data stream, other training settings). ``--ship``
+copies the final network to ``waldo/weights/<preset>.pt`` (or ``<ship-name>.pt``) with its
+record beside it.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import argparse
 import dataclasses
 import functools
 import logging
+import re
 import shutil
 from collections import OrderedDict
 from pathlib import Path
@@ -69,7 +74,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--objects", metavar="NAMES", help="comma-separated training objects (default: every split='train' object)"
     )
     parser.add_argument("--cache-dir", type=Path, help="templates and procedural meshes (default: <library cache>/train)")
+    parser.add_argument(
+        "--augment", choices=("waldo", "sam6d", "none"),
+        help="augmentation preset (default: the --preset's; waldo = with the occlusion-focused ones)",
+    )
+    parser.add_argument(
+        "--threads", type=int, metavar="T",
+        help="torch threads (default: every core; 1 when several runs share the machine)",
+    )
+    parser.add_argument(
+        "--init-from", type=Path, metavar="CKPT",
+        help="fork: start from another run's checkpoint.pt (network, optimiser, step) with these settings",
+    )
     parser.add_argument("--ship", action="store_true", help="copy the final network to waldo/weights/<preset>.pt")
+    parser.add_argument(
+        "--ship-name", metavar="NAME", help="ship as waldo/weights/NAME.pt instead of <preset>.pt (e.g. an ablation network)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(handler=_run)
 
@@ -233,6 +253,10 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--workers {args.workers}: pass 0 (in-process) or more")
     if args.procedural < 0:
         raise ConfigError(f"--procedural {args.procedural}: pass 0 or more shapes")
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads {args.threads}: pass at least 1")
+    if args.ship_name is not None and not re.fullmatch(r"[A-Za-z0-9_\-]+", args.ship_name):
+        raise ConfigError(f"--ship-name {args.ship_name!r}: use letters, digits, '_' and '-' only")
     waldo_cfg = load_config(args.config) if args.config else preset(args.preset)
     cfg = TrainConfig(
         preset=args.preset,
@@ -242,8 +266,9 @@ def _run(args: argparse.Namespace) -> int:
         lr=args.lr,
         checkpoint_every=args.checkpoint_every,
         workers=args.workers,
+        torch_threads=args.threads,
         data=DataConfig(batch_size=args.batch, n_template_pairs=args.template_pairs, frames_reuse=args.frames_reuse),
-        augment=AugmentConfig.preset(args.preset),
+        augment=AugmentConfig.preset(args.augment or args.preset),
     )
     cache = args.cache_dir or _default_cache_dir()
     objects = tuple(n.strip() for n in args.objects.split(",") if n.strip()) if args.objects else None
@@ -259,7 +284,8 @@ def _run(args: argparse.Namespace) -> int:
         waldo_cfg,
         resume=args.resume,
         progress=not args.no_progress,
-        extra_record={"data_recipe": recipe, "command": "waldo-bench train"},
+        extra_record={"data_recipe": recipe, "augment_preset": args.augment or args.preset, "command": "waldo-bench train"},
+        init_from=args.init_from,
     )
     log.info(
         "%s: %d steps in %.0f s; final loss %.3f (coarse %.3f, dense %.3f); record %s",
@@ -267,7 +293,7 @@ def _run(args: argparse.Namespace) -> int:
         result.final.get("loss_coarse", float("nan")), result.final.get("loss_dense", float("nan")), result.record_path,
     )
     if args.ship:
-        _ship(result.weights_path, args.preset)
+        _ship(result.weights_path, args.ship_name or args.preset)
     return 0
 
 

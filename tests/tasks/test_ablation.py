@@ -60,3 +60,41 @@ def test_ablation_scores_every_variant(dataset_root):
     # all four targets are fully visible, so only the last decile (by GT visibility) is filled
     assert full["per_decile_count"][9] == 4
     assert "| centroid | 4 |" in markdown(results, "cmd")
+
+
+def test_a_variant_whose_weights_exist_nowhere_is_skipped(dataset_root, tmp_path):
+    variants = [
+        Variant("centroid", "examples.my_estimator:CentroidEstimator"),
+        Variant("waldo on missing weights", "waldo", weights_of="nobody"),
+    ]
+    results = run_ablation(dataset_root, variants, weights={"nobody": str(tmp_path / "none.pt")}, progress=False)
+    assert [r["variant"]["name"] for r in results] == ["centroid"]
+
+
+def test_default_variants_cover_the_papers_ablations():
+    from tasks.ablation import default_variants
+
+    groups = {v.group for v in default_variants()}
+    assert {"methods", "reference", "K", "N", "sampling", "ranking", "augmentation"} <= groups
+    noaug = [v for v in default_variants() if v.weights_of == "waldo-noaug"]
+    assert len(noaug) == 1 and noaug[0].method == "waldo"
+
+
+def test_record_evaluation_writes_into_a_weights_record(dataset_root, tmp_path):
+    import json
+
+    from tasks.ablation import record_evaluation
+    from waldo.errors import WeightsError
+
+    results = run_ablation(dataset_root, [Variant("centroid", "examples.my_estimator:CentroidEstimator")], progress=False)
+    record = tmp_path / "w.json"
+    record.write_text(json.dumps({"format": "x", "config": {}, "meta": {"steps": 3}}))
+    record_evaluation(record, results, "cmd", "tiny set")
+    meta = json.loads(record.read_text())["meta"]
+    assert meta["steps"] == 3 and meta["evaluation"]["dataset"] == "tiny set"
+    assert meta["evaluation"]["results"][0]["variant"] == "centroid"
+    assert meta["evaluation"]["results"][0]["uar"] == results[0]["uar"]
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    with pytest.raises(WeightsError, match="meta"):
+        record_evaluation(bad, results, "cmd", "tiny set")

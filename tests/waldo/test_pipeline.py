@@ -42,6 +42,8 @@ def true_correspondence_oracle(R_gt, t_gt_mm, threshold=0.15):
     [
         ("waldo", {"pipeline.hypotheses": 2}),  # dynamic sampling, Gumbel-top-k
         ("waldo", {"pipeline.hypotheses": 2, "pipeline.sampling_method": "alias"}),
+        ("waldo", {"pipeline.hypotheses": 2, "pipeline.pose_ranking": "confidence"}),
+        ("waldo", {"pipeline.hypotheses": 2, "pipeline.pose_ranking": "fit"}),
         ("sam6d", {}),  # uniform (farthest-point) dense sampling, one hypothesis
     ],
 )
@@ -132,3 +134,20 @@ def test_last_diagnostics_expose_points_background_probabilities_and_hypotheses(
         box_scene.observation.depth_m[box_scene.observation.mask])) < 20
     est.estimate(_with(box_scene.observation, mask=np.zeros_like(box_scene.observation.mask)), box_scene.model)
     assert est.last_diagnostics is None  # never stale after a NoEstimate
+
+
+def test_fit_ranking_orders_estimates_by_eq3_on_the_refined_poses(box_scene):
+    from scipy.spatial import cKDTree
+
+    cfg = with_tiny_backbone(preset("waldo").replace(**{"pipeline.pose_ranking": "fit", "pipeline.hypotheses": 4}))
+    est = WaldoEstimator(cfg, weights="random", seed=5)
+    result = est.estimate(box_scene.observation, box_scene.model)
+    scores = [e.score for e in result]
+    assert scores == sorted(scores, reverse=True)
+    # the score is Eq. 3 (observed points / summed distance to the posed model cloud, radius units)
+    cloud = next(iter(est._models.values())).cloud
+    obs_mm = est.last_diagnostics.obs_points_cam_mm
+    for e in result:
+        posed = cloud.points * cloud.radius_mm @ e.R_cam_obj.T + e.t_cam_obj_mm
+        d, _ = cKDTree(posed).query(obs_mm)
+        assert e.score == pytest.approx(1.0 / np.mean(d / cloud.radius_mm), rel=1e-3)

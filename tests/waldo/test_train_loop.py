@@ -89,3 +89,41 @@ def test_bad_device_and_config_errors():
         TrainConfig(device="tpu")
     with pytest.raises(ConfigError):
         TrainConfig(steps=-1)
+
+
+def test_resume_accepts_other_execution_settings(world_factory, full_run, tmp_path):
+    """Threads and workers change how a run executes, not what its steps compute."""
+    part = tmp_path / "part"
+    train(world_factory, part, _cfg(2), tiny_config(), progress=False)
+    train(world_factory, part, dataclasses.replace(_cfg(3), torch_threads=1, checkpoint_every=5), tiny_config(), resume=True, progress=False)
+    assert _state(part / "checkpoint.pt")["step"] == 3
+
+
+def test_fork_continues_the_parent_under_other_augmentations(world_factory, full_run, tmp_path):
+    parent = tmp_path / "parent"
+    train(world_factory, parent, _cfg(2), tiny_config(), progress=False)
+    fork = tmp_path / "fork"
+    no_aug = dataclasses.replace(_cfg(3), augment=AugmentConfig.preset("sam6d"))
+    train(world_factory, fork, no_aug, tiny_config(), progress=False, init_from=parent / "checkpoint.pt")
+    state = _state(fork / "checkpoint.pt")
+    assert state["step"] == 3 and len(state["curves"]) == 3
+    # the fork's first two steps are the parent's, the third trained under its own settings
+    assert np.array_equal(np.array(state["curves"])[:2, 2], np.array(_state(parent / "checkpoint.pt")["curves"])[:, 2])
+    record = json.loads((fork / "run.json").read_text())
+    assert record["forked_from"]["step"] == 2
+    assert any(d.startswith("augment.p_depth_noise") for d in record["forked_from"]["differs"])
+    assert state["train_config"]["augment"]["p_depth_noise"] == 0.0
+    # it is an ordinary run from then on: resuming it with its own settings works
+    train(world_factory, fork, dataclasses.replace(no_aug, steps=4), tiny_config(), resume=True, progress=False)
+    assert json.loads((fork / "run.json").read_text())["forked_from"]["step"] == 2
+
+
+def test_fork_refuses_another_network_a_missing_parent_and_a_step_count_not_above_it(world_factory, full_run, tmp_path):
+    parent = full_run[0] / "checkpoint.pt"
+    with pytest.raises(ConfigError, match="network differs"):
+        other = tiny_config().replace(**{"matcher.token_layout": "shared"})
+        train(world_factory, tmp_path / "a", _cfg(4), other, progress=False, init_from=parent)
+    with pytest.raises(ConfigError, match="no such"):
+        train(world_factory, tmp_path / "b", _cfg(4), tiny_config(), progress=False, init_from=tmp_path / "missing.pt")
+    with pytest.raises(ConfigError, match="above"):
+        train(world_factory, tmp_path / "c", _cfg(3), tiny_config(), progress=False, init_from=parent)

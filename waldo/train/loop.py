@@ -42,7 +42,7 @@ import torch._dynamo  # noqa: F401, E402  (order matters, see above)
 from tqdm import tqdm
 
 from waldo.augment import AugmentConfig
-from waldo.checkpoint import save_checkpoint
+from waldo.checkpoint import architecture_mismatch, save_checkpoint
 from waldo.config import WaldoConfig, config_from_dict, config_to_dict
 from waldo.errors import ConfigError, WeightsError
 from waldo.matching import forward_train
@@ -55,6 +55,10 @@ __all__ = ["TrainConfig", "TrainResult", "CURVE_COLUMNS", "train", "train_step",
 logger = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "waldo-train-state-v1"
+
+#: TrainConfig fields that change how a run executes, not what its steps compute (batches depend
+#: only on (seed, step)), so a run may resume or fork with other values of these.
+EXECUTION_FIELDS: frozenset[str] = frozenset({"steps", "workers", "prefetch", "torch_threads", "checkpoint_every", "device"})
 
 #: Columns of curves.csv, in order.
 CURVE_COLUMNS: tuple[str, ...] = (
@@ -288,13 +292,21 @@ def train(
     resume: bool = False,
     progress: bool = True,
     extra_record: dict[str, Any] | None = None,
+    init_from: str | Path | None = None,
 ) -> TrainResult:
     """Train ``waldo_cfg``'s network on batches from ``world_factory`` for ``cfg.steps`` steps in total.
 
     With ``resume`` the run continues from ``out_dir/checkpoint.pt``: the training settings must
-    match (``steps`` may grow); the estimator config stored in the checkpoint is used (with a
-    warning if ``waldo_cfg`` differs, e.g. after a preset changed in the code). Without
-    ``resume``, an existing checkpoint is refused so that no run is overwritten by accident.
+    match (``steps`` may grow; ``EXECUTION_FIELDS`` such as threads and workers may change); the
+    estimator config stored in the checkpoint is used (with a warning if ``waldo_cfg`` differs,
+    e.g. after a preset changed in the code). Without ``resume``, an existing checkpoint is
+    refused so that no run is overwritten by accident.
+
+    ``init_from``: fork a new run from another run's training checkpoint: network, optimiser,
+    RNG, step counter and curves are taken over, so the fork continues the same data stream
+    (step k still depends only on (seed, k)) under *other* training settings, e.g. other
+    augmentations for an ablation that shares the first steps. The estimator config and seed
+    must match the parent's; the record names the parent and what differs.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -307,12 +319,16 @@ def train(
     optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, rows, wall_before = 0, [], 0.0
     cfg_dict, waldo_dict = cfg.to_dict(), config_to_dict(waldo_cfg)
+    fork_info: dict[str, Any] | None = None
+    if init_from is not None and not ckpt_path.exists():
+        fork_info = _fork(Path(init_from), ckpt_path, cfg_dict, waldo_cfg)
+        resume = True
     if ckpt_path.exists():
         if not resume:
             raise ConfigError(f"{ckpt_path} exists; pass --resume to continue that run or choose another --out")
         state = _load_state(ckpt_path)
-        saved_cfg = {k: v for k, v in state["train_config"].items() if k != "steps"}
-        now_cfg = {k: v for k, v in cfg_dict.items() if k != "steps"}
+        saved_cfg = {k: v for k, v in state["train_config"].items() if k not in EXECUTION_FIELDS}
+        now_cfg = {k: v for k, v in cfg_dict.items() if k not in EXECUTION_FIELDS}
         if saved_cfg != now_cfg:
             diff = sorted(k for k in set(saved_cfg) | set(now_cfg) if saved_cfg.get(k) != now_cfg.get(k))
             raise ConfigError(
@@ -332,6 +348,7 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"])
         start, rows, wall_before = int(state["step"]), [list(r) for r in state["curves"]], float(state["wall_s"])
+        fork_info = fork_info or state.get("forked_from")
         logger.info("resuming %s from step %d", out, start)
     elif resume:
         logger.info("no checkpoint in %s: starting from step 0", out)
@@ -354,6 +371,8 @@ def train(
             "curves": rows,
             "wall_s": wall(),
         }
+        if fork_info is not None:
+            state["forked_from"] = fork_info
         _atomic_torch_save(state, ckpt_path)
         _write_curves(out / "curves.csv", rows)
         if rows:
@@ -393,6 +412,7 @@ def train(
         "final_losses_last20": final,
         "train_config": cfg_dict,
         "waldo_config": waldo_dict,
+        **({"forked_from": fork_info} if fork_info is not None else {}),
         **(extra_record or {}),
     }
     weights = save_checkpoint(out / "final.pt", net.cpu(), waldo_cfg, meta=record)
@@ -411,6 +431,36 @@ def _dict_diff(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[s
         elif va != vb:
             out.append(f"{prefix}{k}: {va!r} -> {vb!r}")
     return out
+
+
+def _fork(parent: Path, ckpt_path: Path, cfg_dict: dict[str, Any], waldo_cfg: WaldoConfig) -> dict[str, Any]:
+    """Copy ``parent``'s training state into ``ckpt_path`` with this run's training config.
+
+    The network must have the parent's architecture; the fork then continues with the parent's
+    stored estimator config, as a resume does. Returns what the record keeps about the parent
+    (path, step, the training settings that differ).
+    """
+    if not parent.is_file():
+        raise ConfigError(f"--init-from {parent}: no such training checkpoint (a run folder's checkpoint.pt)")
+    state = _load_state(parent)
+    mismatch = architecture_mismatch(config_from_dict(state["waldo_config"]), waldo_cfg)
+    if mismatch:
+        raise ConfigError(
+            f"--init-from {parent}: its network differs in {mismatch}; "
+            "a fork continues the same network, so use the parent's preset/config"
+        )
+    parent_cfg = state["train_config"]
+    if parent_cfg.get("seed") != cfg_dict.get("seed"):
+        raise ConfigError(f"--init-from {parent}: parent seed {parent_cfg.get('seed')} != --seed {cfg_dict.get('seed')}")
+    if int(state["step"]) >= int(cfg_dict["steps"]):
+        raise ConfigError(f"--init-from {parent}: the parent is at step {state['step']}; pass --steps above it")
+    differs = [d for d in _dict_diff(parent_cfg, cfg_dict) if d.split(":")[0].split(".")[0] not in EXECUTION_FIELDS]
+    info = {"path": str(parent), "step": int(state["step"]), "differs": differs}
+    state["train_config"] = cfg_dict
+    state["forked_from"] = info
+    _atomic_torch_save(state, ckpt_path)
+    logger.info("forked %s at step %d into %s (differs: %s)", parent, info["step"], ckpt_path.parent, differs or "nothing")
+    return info
 
 
 def _load_state(path: Path) -> dict[str, Any]:
