@@ -127,3 +127,15 @@ def test_fork_refuses_another_network_a_missing_parent_and_a_step_count_not_abov
         train(world_factory, tmp_path / "b", _cfg(4), tiny_config(), progress=False, init_from=tmp_path / "missing.pt")
     with pytest.raises(ConfigError, match="above"):
         train(world_factory, tmp_path / "c", _cfg(3), tiny_config(), progress=False, init_from=parent)
+
+
+def test_fork_from_network_only_weights_continues_the_step_count(world_factory, full_run, tmp_path):
+    weights = full_run[1].weights_path  # final.pt: waldo.checkpoint format, 3 steps, no optimiser state
+    fork = tmp_path / "warm"
+    train(world_factory, fork, _cfg(5), tiny_config(), progress=False, init_from=weights)
+    state = _state(fork / "checkpoint.pt")
+    assert state["step"] == 5 and state["optimizer"] is not None
+    assert read_curves(fork / "curves.csv")["step"].tolist() == [3, 4]
+    record = json.loads((fork / "run.json").read_text())
+    assert record["forked_from"]["step"] == 3 and record["forked_from"]["optimizer_state"] is False
+    assert record["steps"] == 5

@@ -345,7 +345,8 @@ def train(
             net = build_network(waldo_cfg, seed=cfg.seed).to(device)
             optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         net.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
+        if state["optimizer"] is not None:  # None: forked from network-only weights
+            optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"])
         start, rows, wall_before = int(state["step"]), [list(r) for r in state["curves"]], float(state["wall_s"])
         fork_info = fork_info or state.get("forked_from")
@@ -441,8 +442,8 @@ def _fork(parent: Path, ckpt_path: Path, cfg_dict: dict[str, Any], waldo_cfg: Wa
     (path, step, the training settings that differ).
     """
     if not parent.is_file():
-        raise ConfigError(f"--init-from {parent}: no such training checkpoint (a run folder's checkpoint.pt)")
-    state = _load_state(parent)
+        raise ConfigError(f"--init-from {parent}: no such checkpoint (a run's checkpoint.pt, or shipped weights)")
+    state = _parent_state(parent, cfg_dict)
     mismatch = architecture_mismatch(config_from_dict(state["waldo_config"]), waldo_cfg)
     if mismatch:
         raise ConfigError(
@@ -455,12 +456,45 @@ def _fork(parent: Path, ckpt_path: Path, cfg_dict: dict[str, Any], waldo_cfg: Wa
     if int(state["step"]) >= int(cfg_dict["steps"]):
         raise ConfigError(f"--init-from {parent}: the parent is at step {state['step']}; pass --steps above it")
     differs = [d for d in _dict_diff(parent_cfg, cfg_dict) if d.split(":")[0].split(".")[0] not in EXECUTION_FIELDS]
-    info = {"path": str(parent), "step": int(state["step"]), "differs": differs}
+    info = {"path": str(parent), "step": int(state["step"]), "differs": differs,
+            "optimizer_state": state["optimizer"] is not None}
     state["train_config"] = cfg_dict
     state["forked_from"] = info
     _atomic_torch_save(state, ckpt_path)
     logger.info("forked %s at step %d into %s (differs: %s)", parent, info["step"], ckpt_path.parent, differs or "nothing")
     return info
+
+
+def _parent_state(parent: Path, cfg_dict: dict[str, Any]) -> dict[str, Any]:
+    """A training state from a run's checkpoint.pt, or from network-only weights
+    (``waldo.checkpoint`` format, e.g. ``waldo/weights/waldo.pt``): then the optimiser starts
+    afresh (AdamW moments rebuild within a few dozen steps) and the step counter continues from
+    the weights' recorded steps, so the data stream goes on where the weights' run stopped."""
+    try:
+        payload = torch.load(parent, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for truncated/corrupt files
+        raise WeightsError(f"--init-from {parent} cannot be read ({type(exc).__name__}: {exc})") from exc
+    if isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT:
+        return payload
+    from waldo.checkpoint import FORMAT as WEIGHTS_FORMAT
+
+    if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
+        raise WeightsError(f"--init-from {parent}: neither a training checkpoint nor waldo weights")
+    meta = payload.get("meta", {})
+    steps = meta.get("steps")
+    if not isinstance(steps, int):
+        raise WeightsError(f"--init-from {parent}: the weights record no training steps (meta.steps)")
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "step": steps,
+        "model": payload["state_dict"],
+        "optimizer": None,
+        "torch_rng": torch.get_rng_state(),
+        "train_config": meta.get("train_config", cfg_dict),
+        "waldo_config": payload["config"],
+        "curves": [],
+        "wall_s": float(meta.get("wall_s", 0.0)),
+    }
 
 
 def _load_state(path: Path) -> dict[str, Any]:
