@@ -78,6 +78,31 @@ def default_variants(methods: tuple[str, ...] = ("waldo", "sam6d", "vit-ransac")
     return out
 
 
+def parse_variant(text: str) -> Variant:
+    """``NAME=METHOD[:FIELD=VALUE,...]`` (values read as YAML scalars) -> a ``Variant`` on the
+    ablation subset, e.g. ``"K16 N1=waldo:pipeline.hypotheses=16,pipeline.refine_steps=1"``."""
+    import yaml
+
+    from tasks.errors import TasksError
+
+    name, sep, rest = text.partition("=")
+    method, fields = rest, ""
+    head, colon, tail = rest.rpartition(":")
+    if colon and "=" in tail:  # a plug-in's import path has a ':' of its own
+        method, fields = head, tail
+    if not sep or not name.strip() or not method.strip():
+        raise TasksError(f"--variant {text!r}: expected NAME=METHOD[:FIELD=VALUE,...]")
+    overrides = []
+    for item in filter(None, (f.strip() for f in fields.split(","))):
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise TasksError(f"--variant {text!r}: {item!r} is not FIELD=VALUE (e.g. pipeline.hypotheses=16)")
+        overrides.append((key.strip(), yaml.safe_load(value)))
+    if overrides and method.strip() not in ("waldo", "sam6d"):
+        raise TasksError(f"--variant {text!r}: config fields apply to waldo or sam6d only")
+    return Variant(name.strip(), method.strip(), tuple(overrides), group="custom")
+
+
 def _weights_for(variant: Variant, weights: dict[str, str | None]) -> str | None:
     """The checkpoint a variant runs; None = the method's own shipped weights."""
     owner = variant.weights_of or variant.method

@@ -14,7 +14,11 @@ def register(subparsers: Any) -> None:
                               description=__doc__)
     p.add_argument("--dataset", type=Path, required=True, help="BOP dataset made by `waldo-bench scenes`")
     p.add_argument("--methods", default="waldo,sam6d,vit-ransac", help="methods evaluated on every image")
-    p.add_argument("--no-ablations", action="store_true", help="methods only")
+    p.add_argument("--no-ablations", action="store_true", help="methods only (plus any --variant)")
+    p.add_argument(
+        "--variant", action="append", default=[], metavar="NAME=METHOD[:FIELD=VALUE,...]",
+        help="an extra variant on the ablation subset, e.g. 'K16 N1=waldo:pipeline.hypotheses=16,pipeline.refine_steps=1'",
+    )
     p.add_argument("--ablation-per-decile", type=int, default=10, help="images per decile for the ablations")
     p.add_argument("--weights", action="append", default=[], metavar="METHOD=PATH", help="checkpoint per method")
     p.add_argument("--seed", type=int, default=0)
@@ -37,6 +41,7 @@ def _run(args: argparse.Namespace) -> int:
         Variant,
         default_variants,
         markdown,
+        parse_variant,
         record_evaluation,
         run_ablation,
         write_results,
@@ -46,11 +51,13 @@ def _run(args: argparse.Namespace) -> int:
     torch.set_num_threads(2)
     methods = tuple(parse_methods(args.methods))
     variants = [Variant(m, m) for m in methods] if args.no_ablations else default_variants(methods)
+    variants += [parse_variant(v) for v in args.variant]
     weights: dict[str, str | None] = dict(parse_weights(args.weights))
     results = run_ablation(args.dataset, variants, weights, args.ablation_per_decile, args.seed, progress=not args.no_progress)
     parts = ["waldo-bench", "ablate", "--dataset", str(args.dataset), "--methods", ",".join(methods),
              "--ablation-per-decile", str(args.ablation_per_decile), "--seed", str(args.seed)]
     parts += [f"--weights={w}" for w in args.weights] + (["--no-ablations"] if args.no_ablations else [])
+    parts += [f"--variant={v}" for v in args.variant]
     command = " ".join(shlex.quote(p) for p in parts)
     md = args.out.with_suffix(".md")
     write_results(results, args.out, md, command)

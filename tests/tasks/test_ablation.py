@@ -98,3 +98,16 @@ def test_record_evaluation_writes_into_a_weights_record(dataset_root, tmp_path):
     bad.write_text("[1, 2]")
     with pytest.raises(WeightsError, match="meta"):
         record_evaluation(bad, results, "cmd", "tiny set")
+
+
+def test_parse_variant_reads_fields_as_yaml_scalars_and_rejects_malformed_text():
+    from tasks.ablation import parse_variant
+    from tasks.errors import TasksError
+
+    v = parse_variant("K16 N1=waldo:pipeline.hypotheses=16,pipeline.refine_steps=1,pipeline.pose_ranking=fit")
+    assert v.name == "K16 N1" and v.method == "waldo" and v.group == "custom"
+    assert v.overrides == (("pipeline.hypotheses", 16), ("pipeline.refine_steps", 1), ("pipeline.pose_ranking", "fit"))
+    assert parse_variant("mine=examples.my_estimator:CentroidEstimator").overrides == ()
+    for bad in ("no-method", "=waldo", "x=waldo:=3", "x=fpfh-icp:pipeline.hypotheses=2"):
+        with pytest.raises(TasksError):
+            parse_variant(bad)
