@@ -201,10 +201,16 @@ def write_results(results: list[dict[str, Any]], json_path: Path, md_path: Path,
 
 
 def record_evaluation(
-    record_path: Path, results: list[dict[str, Any]], command: str, dataset_note: str, variants: tuple[str, ...] | None = None
+    record_path: Path,
+    results: list[dict[str, Any]],
+    command: str,
+    dataset_note: str,
+    variants: tuple[str, ...] | None = None,
+    key: str = "evaluation",
 ) -> None:
     """Store the evaluation in a shipped weights record (``waldo/weights/<name>.json``,
-    under ``meta.evaluation``), replacing an older one; written atomically."""
+    under ``meta.<key>``: ``evaluation``, or ``selection`` for the validation that chose the
+    inference switches), replacing an older one; written atomically."""
     from waldo.errors import WeightsError
 
     try:
@@ -218,7 +224,7 @@ def record_evaluation(
         for r in results
         if variants is None or r["variant"]["name"] in variants
     ]
-    record["meta"]["evaluation"] = {"dataset": dataset_note, "scoring": _SCORING_NOTE, "command": command, "results": rows}
+    record["meta"][key] = {"dataset": dataset_note, "scoring": _SCORING_NOTE, "command": command, "results": rows}
     tmp = record_path.with_name(record_path.name + ".tmp")
     tmp.write_text(json.dumps(record, indent=2), encoding="utf-8")
     os.replace(tmp, record_path)

@@ -27,6 +27,10 @@ def register(subparsers: Any) -> None:
         "--record", action="append", type=Path, default=[], metavar="JSON",
         help="also store the evaluation in this weights record (waldo/weights/<name>.json); repeatable",
     )
+    p.add_argument(
+        "--record-key", default="evaluation", choices=("evaluation", "selection"),
+        help="where --record stores it: the evaluation, or the validation that chose the preset (default evaluation)",
+    )
     p.add_argument("--dataset-note", default=None, help="how the dataset was made, for --record (default: its path)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=_run)
@@ -64,6 +68,6 @@ def _run(args: argparse.Namespace) -> int:
     print(markdown(results, command))
     print(f"written to {args.out} and {md}")
     for record in args.record:
-        record_evaluation(record, results, command, args.dataset_note or str(args.dataset))
+        record_evaluation(record, results, command, args.dataset_note or str(args.dataset), key=args.record_key)
         print(f"evaluation stored in {record}")
     return 0

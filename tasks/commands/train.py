@@ -298,7 +298,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _ship(weights: Path, preset_name: str, target: Path | None = None) -> Path:
-    """Copy the final network and its record into the package (``waldo/weights/<preset>.pt``).
+    """Copy the final network and its record into the package (``waldo/weights/<preset>.pt``),
+    with the run's curves beside them (``<preset>_curves.csv`` / ``.png``) when it has them.
 
     The copy is refused above 50 MB (the repository's limit per shipped checkpoint).
     """
@@ -310,7 +311,12 @@ def _ship(weights: Path, preset_name: str, target: Path | None = None) -> Path:
         raise WeightsError(f"{weights} is {size_mb:.1f} MB; shipped weights must stay under {_MAX_SHIPPED_MB:.0f} MB")
     target = target or default_weights_path(preset_name)
     target.parent.mkdir(parents=True, exist_ok=True)
-    for src, dst in ((weights, target), (weights.with_suffix(".json"), target.with_suffix(".json"))):
+    copies = [(weights, target), (weights.with_suffix(".json"), target.with_suffix(".json"))]
+    for ext in (".csv", ".png"):
+        curves = weights.parent / f"curves{ext}"
+        if curves.is_file():
+            copies.append((curves, target.with_name(f"{target.stem}_curves{ext}")))
+    for src, dst in copies:
         tmp = dst.with_name(dst.name + ".tmp")
         shutil.copyfile(src, tmp)
         tmp.replace(dst)

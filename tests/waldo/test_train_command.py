@@ -44,9 +44,12 @@ def test_ship_copies_weights_and_record_and_enforces_the_size_limit(tmp_path):
     src = tmp_path / "final.pt"
     src.write_bytes(b"w" * 1000)
     src.with_suffix(".json").write_text('{"steps": 3}')
+    (tmp_path / "curves.csv").write_text("step,loss\n0,1.0\n")
     target = _ship(src, "waldo", tmp_path / "weights" / "waldo.pt")
     assert target.read_bytes() == src.read_bytes()
     assert json.loads(target.with_suffix(".json").read_text()) == {"steps": 3}
+    assert (tmp_path / "weights" / "waldo_curves.csv").read_text().startswith("step,loss")
+    assert not (tmp_path / "weights" / "waldo_curves.png").exists()  # the run had none
     big = tmp_path / "big.pt"
     with big.open("wb") as f:
         f.truncate(51_000_000)  # sparse file: 51 MB without writing them
