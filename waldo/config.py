@@ -114,6 +114,9 @@ class PipelineConfig:
     # fraction, as the paper) or "fit" (Eq. 3 re-evaluated on the refined poses against the whole
     # model cloud: independent of the token predictions an under-trained dense stage gets wrong).
     pose_ranking: PoseRanking = "confidence"
+    # Weighted SVD of the dense stage on the foreground points only ("foreground", SAM-6D) or on
+    # every observed point weighted by its best assignment value ("soft"; see pose_from_assignment).
+    svd_weights: Literal["foreground", "soft"] = "foreground"
 
 
 @dataclass(frozen=True)
@@ -216,6 +219,8 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError(f"pipeline.sampling={p.sampling!r}; expected 'dynamic' or 'uniform'")
     if p.pose_ranking not in ("confidence", "fit"):
         raise WaldoError(f"pipeline.pose_ranking={p.pose_ranking!r}; expected 'confidence' or 'fit'")
+    if p.svd_weights not in ("foreground", "soft"):
+        raise WaldoError(f"pipeline.svd_weights={p.svd_weights!r}; expected 'foreground' or 'soft'")
     if m.token_layout not in ("separate", "shared"):
         raise WaldoError(f"matcher.token_layout={m.token_layout!r}; expected 'separate' or 'shared'")
     if p.hypotheses < 1 or p.refine_steps < 1:

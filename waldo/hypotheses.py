@@ -138,7 +138,11 @@ class DensePose:
 
 
 def pose_from_assignment(
-    logits: torch.Tensor, pts_o: torch.Tensor, pts_m: torch.Tensor, inlier_threshold: float = 0.1
+    logits: torch.Tensor,
+    pts_o: torch.Tensor,
+    pts_m: torch.Tensor,
+    inlier_threshold: float = 0.1,
+    svd_weights: str = "foreground",
 ) -> DensePose:
     """Weighted SVD on the soft dense assignment, and a pose confidence.
 
@@ -148,6 +152,11 @@ def pose_from_assignment(
     the model points, weighted by its best assignment value. Confidence = foreground fraction x
     inlier fraction (foreground points whose residual under the solved pose is below
     ``inlier_threshold``), as SAM-6D's pose score.
+
+    ``svd_weights``: ``"foreground"`` (as SAM-6D) solves on the foreground points only;
+    ``"soft"`` on every observed point weighted by its best assignment value, so a point whose
+    mass sits mostly on the token counts little but not nothing. With fewer than 3 foreground
+    points (no rotation is determined by them) "foreground" falls back to "soft".
     """
     S = dual_softmax(logits)
     rows = S[:, 1:, :]  # (B, No, 1+Nm)
@@ -156,11 +165,17 @@ def pose_from_assignment(
     corr = rows[:, :, 1:]
     mass = corr.sum(dim=2, keepdim=True).clamp_min(1e-12)
     m_hat = (corr / mass) @ pts_m  # (B, No, 3)
-    w = corr.max(dim=2).values * fg
-    # an instance with no foreground at all still gets a (low-confidence) fit on every point
-    none = w.sum(dim=1) <= 1e-12
-    if none.any():
-        w = torch.where(none[:, None], corr.max(dim=2).values + 1e-6, w)
+    soft = corr.max(dim=2).values + 1e-6
+    if svd_weights == "soft":
+        w = soft
+    elif svd_weights == "foreground":
+        w = corr.max(dim=2).values * fg
+        # too few foreground points to fix a rotation: a (low-confidence) fit on every point
+        few = fg.sum(dim=1) < 3
+        if few.any():
+            w = torch.where(few[:, None], soft, w)
+    else:
+        raise ValueError(f"svd_weights={svd_weights!r}; expected 'foreground' or 'soft'")
     R, t = weighted_procrustes(m_hat, pts_o, w)
     resid = torch.linalg.norm(m_hat @ R.transpose(1, 2) + t[:, None] - pts_o, dim=-1)
     fg_f = fg.float()
