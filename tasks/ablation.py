@@ -7,8 +7,9 @@ mask, unseen objects) with every variant and scores it with the BOP19 errors (pr
 * methods: ``waldo``, ``sam6d``, ``vit-ransac`` (and any other ``tasks.methods`` name);
 * K in {1, 2, 4, 8, 16} coarse hypotheses and N in {1, 2, 4, 8} refinement steps (waldo weights);
 * dense sampling dynamic vs uniform (waldo weights);
-* pose ranking: the K refined hypotheses ranked by the dense confidence instead of the preset's
-  Eq. 3 fit (``pipeline.pose_ranking``);
+* pose ranking: the K refined hypotheses ranked the other way than the preset's
+  (``pipeline.pose_ranking``: dense confidence or Eq. 3 fit), and the dense SVD weighted the
+  other way (``pipeline.svd_weights``: foreground points only or soft on every point);
 * with vs without augmentation: the waldo network trained without the occlusion-focused
   augmentations (``waldo_noaug`` weights, ``waldo-bench train --preset waldo --augment sam6d``)
   under waldo's inference, and the sam6d-trained network run with WALDO's inference switches,
@@ -51,19 +52,23 @@ class Variant:
 
 
 def default_variants(methods: tuple[str, ...] = ("waldo", "sam6d", "vit-ransac")) -> list[Variant]:
-    out = [Variant(m, m) for m in methods]
-    # the default (K = 8, N = 2, dynamic) again on the ablation subset, so every ablation row has
-    # a reference on the same instances
-    out.append(Variant("waldo default (ablation subset)", "waldo", (("pipeline.hypotheses", 8),), group="reference"))
-    for k in (1, 2, 4, 16):
-        out.append(Variant(f"waldo K={k}", "waldo", (("pipeline.hypotheses", k),), group="K"))
-    for n in (1, 4, 8):
-        out.append(Variant(f"waldo N={n}", "waldo", (("pipeline.refine_steps", n),), group="N"))
-    out.append(Variant("waldo uniform sampling", "waldo", (("pipeline.sampling", "uniform"),), group="sampling"))
     from waldo.config import preset
 
-    other = "confidence" if preset("waldo").pipeline.pose_ranking == "fit" else "fit"
+    base = preset("waldo").pipeline
+    out = [Variant(m, m) for m in methods]
+    # the default again on the ablation subset, so every ablation row has a reference on the same instances
+    out.append(Variant("waldo default (ablation subset)", "waldo", weights_of="waldo", group="reference"))
+    for k in (1, 2, 4, 8, 16):
+        if k != base.hypotheses:
+            out.append(Variant(f"waldo K={k}", "waldo", (("pipeline.hypotheses", k),), group="K"))
+    for n in (1, 2, 4, 8):
+        if n != base.refine_steps:
+            out.append(Variant(f"waldo N={n}", "waldo", (("pipeline.refine_steps", n),), group="N"))
+    out.append(Variant("waldo uniform sampling", "waldo", (("pipeline.sampling", "uniform"),), group="sampling"))
+    other = "confidence" if base.pose_ranking == "fit" else "fit"
     out.append(Variant(f"waldo ranked by {other}", "waldo", (("pipeline.pose_ranking", other),), group="ranking"))
+    svd = "soft" if base.svd_weights == "foreground" else "foreground"
+    out.append(Variant(f"waldo dense SVD weights {svd}", "waldo", (("pipeline.svd_weights", svd),), group="svd"))
     out.append(
         Variant("waldo net trained without occlusion augmentations", "waldo", weights_of="waldo-noaug", group="augmentation")
     )
@@ -71,7 +76,12 @@ def default_variants(methods: tuple[str, ...] = ("waldo", "sam6d", "vit-ransac")
         Variant(
             "sam6d net + WALDO inference",
             "sam6d",
-            (("pipeline.sampling", "dynamic"), ("pipeline.hypotheses", 8), ("pipeline.refine_steps", 2)),
+            (
+                ("pipeline.sampling", base.sampling),
+                ("pipeline.hypotheses", base.hypotheses),
+                ("pipeline.refine_steps", base.refine_steps),
+                ("pipeline.pose_ranking", base.pose_ranking),
+            ),
             group="augmentation",
         )
     )

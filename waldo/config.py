@@ -5,8 +5,9 @@ arguments. All distances are in units of the object radius ("normalised units"),
 SAM-6D's thresholds.
 
 Presets:
-* ``waldo``: dynamic dense sampling, K=8 hypotheses, N=2 refinement steps (the default until
-  the N ablation is run), separate background (observation) and occlusion (model) tokens.
+* ``waldo``: dynamic dense sampling, K=16 hypotheses, N=1 dense pass (N is the refinement
+  switch; both chosen on a seen-object validation set), the refined poses ranked by Eq. 3
+  (``pose_ranking="fit"``), separate background (observation) and occlusion (model) tokens.
 * ``sam6d``: the same machinery switched off: static farthest-point dense sampling, K=1, N=1,
   one background token shared by both sides.
 
@@ -145,7 +146,11 @@ class WaldoConfig:
 
 
 def _waldo() -> WaldoConfig:
-    return WaldoConfig(name="waldo")
+    # K = 16, N = 1 and the Eq. 3 fit ranking were chosen on a seen-object validation set with
+    # the shipped 2,500-step weights (waldo/weights/waldo.json, meta.selection), never on the
+    # evaluation set: with confidence ranking K = 8 / N = 2 scored UAR 0.50 there, fit 0.65, and
+    # K = 16 / N = 1 / fit 0.68 (a second dense pass did not pay at this training stage).
+    return WaldoConfig(name="waldo", pipeline=PipelineConfig(hypotheses=16, refine_steps=1, pose_ranking="fit"))
 
 
 def _sam6d() -> WaldoConfig:
