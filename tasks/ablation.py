@@ -210,12 +210,14 @@ def write_results(results: list[dict[str, Any]], json_path: Path, md_path: Path,
     md_path.write_text(markdown(results, command), encoding="utf-8")
 
 
+_SCORING_NOTE = "BOP19 VSD/MSSD/MSPD, preset 'occlusion' (each image's controlled target); UAR = mean over deciles and metrics"
+
+
 def record_evaluation(
     record_path: Path,
     results: list[dict[str, Any]],
     command: str,
     dataset_note: str,
-    variants: tuple[str, ...] | None = None,
     key: str = "evaluation",
 ) -> None:
     """Store the evaluation in a shipped weights record (``waldo/weights/<name>.json``,
@@ -229,15 +231,8 @@ def record_evaluation(
         raise WeightsError(f"--record {record_path}: not a readable weights record ({exc})") from exc
     if not isinstance(record, dict) or not isinstance(record.get("meta"), dict):
         raise WeightsError(f"--record {record_path}: expected a weights record with a 'meta' section (waldo/weights/*.json)")
-    rows = [
-        {**{k: v for k, v in r.items() if k != "variant"}, "variant": r["variant"]["name"]}
-        for r in results
-        if variants is None or r["variant"]["name"] in variants
-    ]
+    rows = [{**{k: v for k, v in r.items() if k != "variant"}, "variant": r["variant"]["name"]} for r in results]
     record["meta"][key] = {"dataset": dataset_note, "scoring": _SCORING_NOTE, "command": command, "results": rows}
     tmp = record_path.with_name(record_path.name + ".tmp")
     tmp.write_text(json.dumps(record, indent=2), encoding="utf-8")
     os.replace(tmp, record_path)
-
-
-_SCORING_NOTE = "BOP19 VSD/MSSD/MSPD, preset 'occlusion' (each image's controlled target); UAR = mean over deciles and metrics"

@@ -165,11 +165,12 @@ def pose_from_assignment(
     corr = rows[:, :, 1:]
     mass = corr.sum(dim=2, keepdim=True).clamp_min(1e-12)
     m_hat = (corr / mass) @ pts_m  # (B, No, 3)
-    soft = corr.max(dim=2).values + 1e-6
+    best_mass = corr.max(dim=2).values
+    soft = best_mass + 1e-6
     if svd_weights == "soft":
         w = soft
     elif svd_weights == "foreground":
-        w = corr.max(dim=2).values * fg
+        w = best_mass * fg
         # too few foreground points to fix a rotation: a (low-confidence) fit on every point
         few = fg.sum(dim=1) < 3
         if few.any():

@@ -305,8 +305,9 @@ def train(
     ``init_from``: fork a new run from another run's training checkpoint: network, optimiser,
     RNG, step counter and curves are taken over, so the fork continues the same data stream
     (step k still depends only on (seed, k)) under *other* training settings, e.g. other
-    augmentations for an ablation that shares the first steps. The estimator config and seed
-    must match the parent's; the record names the parent and what differs.
+    augmentations for an ablation that shares the first steps. The network architecture and seed
+    must match the parent's (its stored estimator config is then used, as on resume); the parent
+    may also be network-only weights (fresh optimiser). The record names the parent and what differs.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
