@@ -50,6 +50,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from sim_scenes.atomic import write_bytes_atomic
 from sim_scenes.conventions import invert_T, make_T
 from sim_scenes.errors import BopFormatError
 from sim_scenes.occlusion import in_band
@@ -107,16 +108,10 @@ class ModelEntry:
 # Atomic file helpers
 
 
-def _tmp_path(path: Path) -> Path:
-    # Hidden, same directory (so the rename is atomic), and never matching a BOP file pattern.
-    return path.with_name(f".{path.name}.tmp")
-
-
 def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    tmp = _tmp_path(path)
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
+    # Hidden temporary name of this writer's own in the same directory (so the rename is atomic),
+    # never matching a BOP file pattern; stale ones match ``.*.tmp`` (``_remove_stale_tmp``).
+    write_bytes_atomic(path, data)
 
 
 def _json_default(value: Any) -> Any:

@@ -68,6 +68,7 @@ import trimesh
 from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.distance import pdist
 
+from sim_scenes.atomic import save_npy_atomic, save_npz_atomic
 from sim_scenes.conventions import MM_PER_M
 from sim_scenes.errors import MeshError, UnknownObjectError
 from sim_scenes.types import ModelInfo
@@ -409,9 +410,7 @@ class ObjectAsset:
         texture = _downsample(raw.texture(), RENDER_TEXTURE_MAX_PX)
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(path.name + f".tmp{os.getpid()}.npy")
-            np.save(tmp, texture)
-            os.replace(tmp, path)
+            save_npy_atomic(path, texture)
         return texture
 
     # -- geometry for BOP ---------------------------------------------------------------------
@@ -451,7 +450,7 @@ class ObjectAsset:
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             axes = np.array([a for a, _ in continuous]).reshape(-1, 3)
-            _save_npz_atomic(path, discrete=discrete, continuous_axes=axes)
+            save_npz_atomic(path, discrete=discrete, continuous_axes=axes)
         return discrete, continuous
 
     # -- physics --------------------------------------------------------------------------------
@@ -496,7 +495,7 @@ class ObjectAsset:
             hulls = [_hull_vertices(vertices_m)]
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
-            _save_npz_atomic(path, **{f"part_{i}": h for i, h in enumerate(hulls)})
+            save_npz_atomic(path, **{f"part_{i}": h for i, h in enumerate(hulls)})
         return hulls
 
     @functools.cached_property
@@ -814,7 +813,7 @@ def _simulation_mesh(raw: _RawObject, max_faces: int, cache_dir: Path | None) ->
         arrays = {"vertices": vertices, "faces": faces}
         if corner_uv is not None:
             arrays["corner_uv"] = corner_uv
-        _save_npz_atomic(path, **arrays)
+        save_npz_atomic(path, **arrays)
     return _SimMesh(vertices, faces, corner_uv)
 
 
@@ -961,12 +960,6 @@ def _array_hash(*arrays: np.ndarray) -> str:
     for a in arrays:
         h.update(np.ascontiguousarray(a).tobytes())
     return h.hexdigest()[:16]
-
-
-def _save_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
 
 
 def _id_ranges(ids: list[int]) -> str:

@@ -27,6 +27,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.distance import pdist
 
+from sim_scenes.atomic import temp_path_for, write_bytes_atomic
 from sim_scenes.errors import MeshError
 
 __all__ = [
@@ -329,19 +330,23 @@ def write_shapes(shapes: list[ProceduralShape], out_dir: str | Path) -> list[Pat
             folder = out / shape.name
             path = folder / f"{shape.name}.obj"
             if not path.is_file():
-                tmp = out / f".{shape.name}.tmp"
-                if tmp.exists():
-                    shutil.rmtree(tmp)
+                # a folder of this writer's own (several training runs may share the cache)
+                tmp = temp_path_for(folder)
                 tmp.mkdir()
-                shape.mesh_mm.export(tmp / path.name)
-                if folder.exists():
-                    shutil.rmtree(folder)
-                tmp.rename(folder)
+                try:
+                    shape.mesh_mm.export(tmp / path.name)
+                    if folder.exists() and not path.is_file():
+                        shutil.rmtree(folder, ignore_errors=True)  # a leftover without its mesh
+                    try:
+                        tmp.rename(folder)
+                    except OSError:
+                        if not path.is_file():  # not another writer's complete folder: a real error
+                            raise
+                finally:
+                    shutil.rmtree(tmp, ignore_errors=True)
         else:
             path = out / f"{shape.name}.ply"
-            tmp_file = out / f".{shape.name}.ply.tmp"
-            tmp_file.write_bytes(shape.mesh_mm.export(file_type="ply"))
-            tmp_file.replace(path)
+            write_bytes_atomic(path, shape.mesh_mm.export(file_type="ply"))
         paths.append(path)
     return paths
 

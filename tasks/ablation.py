@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from waldo.atomic import write_text_atomic
+
 __all__ = ["Variant", "default_variants", "run_ablation", "markdown", "write_results", "record_evaluation"]
 
 log = logging.getLogger(__name__)
@@ -233,6 +235,4 @@ def record_evaluation(
         raise WeightsError(f"--record {record_path}: expected a weights record with a 'meta' section (waldo/weights/*.json)")
     rows = [{**{k: v for k, v in r.items() if k != "variant"}, "variant": r["variant"]["name"]} for r in results]
     record["meta"][key] = {"dataset": dataset_note, "scoring": _SCORING_NOTE, "command": command, "results": rows}
-    tmp = record_path.with_name(record_path.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2), encoding="utf-8")
-    os.replace(tmp, record_path)
+    write_text_atomic(record_path, json.dumps(record, indent=2))

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from waldo.atomic import write_text_atomic
+
 __all__ = ["MethodResult", "run_method_benchmark", "format_table", "markdown_table"]
 
 
@@ -184,7 +186,5 @@ def markdown_table(results: list[MethodResult], command: str, dataset_dir: str |
 def write_markdown(path: str | os.PathLike[str], text: str) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    write_text_atomic(path, text)
     return path

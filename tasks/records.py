@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from tasks.errors import TasksError
+from waldo.atomic import atomic_open
 
 __all__ = ["RecordStore", "DuplicateRecordError", "write_json_atomic"]
 
@@ -31,13 +32,9 @@ def write_json_atomic(path: str | os.PathLike[str], payload: Any, indent: int | 
     """Write JSON to ``path`` via a temporary file and an atomic rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as fh:
+    with atomic_open(path, "w", fsync=True, encoding="utf-8") as fh:
         json.dump(payload, fh, indent=indent, sort_keys=True)
         fh.write("\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 class RecordStore:

@@ -13,6 +13,7 @@ from typing import Any
 
 import torch
 
+from waldo.atomic import atomic_open, write_text_atomic
 from waldo.config import WaldoConfig, config_from_dict, config_to_dict
 from waldo.errors import WaldoError, WeightsError
 from waldo.model.factory import build_network
@@ -56,10 +57,9 @@ def save_checkpoint(path: str | Path, net: WaldoNet, config: WaldoConfig, meta: 
         raise WaldoError(f"checkpoint meta must be JSON-able: {exc}") from exc
     payload = {"format": FORMAT, "config": config_to_dict(config), "meta": meta, "state_dict": net.state_dict()}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
-    path.with_suffix(".json").write_text(json.dumps({"format": FORMAT, "config": payload["config"], "meta": meta}, indent=2))
+    with atomic_open(path, "wb") as fh:
+        torch.save(payload, fh)
+    write_text_atomic(path.with_suffix(".json"), json.dumps({"format": FORMAT, "config": payload["config"], "meta": meta}, indent=2))
     return path
 
 

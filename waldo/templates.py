@@ -22,6 +22,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
+from waldo.atomic import save_npz_atomic
 from waldo.errors import ModelError
 from waldo.geometry import backproject_pixels, depth_normals
 from waldo.sampling import farthest_point_sampling
@@ -240,9 +241,9 @@ def save_object_model(model: ObjectModel, path: Path) -> None:
             t_t_mm=np.stack([v.t_cam_obj_mm for v in t]),
         )
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(path)  # atomic: a crash never leaves a half-written cache entry
+    # a temporary name of this process's own, renamed into place: concurrent writers of one entry
+    # (two sweep workers preparing the same object) never share a file, readers never see half of one
+    save_npz_atomic(path, compressed=True, **arrays)
 
 
 def load_object_model(path: Path) -> ObjectModel:

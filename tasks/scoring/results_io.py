@@ -33,6 +33,7 @@ import numpy as np
 
 from tasks.errors import ResultsFormatError
 from tasks.scoring.recall import PoseScores, ScoredPose
+from waldo.atomic import atomic_open, write_text_atomic
 
 __all__ = [
     "RESULTS_HEADER",
@@ -145,8 +146,7 @@ def read_results_csv(
 def write_results_csv(path: str | os.PathLike[str], rows: Iterable[ScoredPose]) -> None:
     """Write ``rows`` as a BOP results CSV (atomically: a temporary file renamed into place)."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as fh:
+    with atomic_open(path, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(RESULTS_HEADER)
         for r in rows:
@@ -155,7 +155,6 @@ def write_results_csv(path: str | os.PathLike[str], rows: Iterable[ScoredPose]) 
             writer.writerow(
                 [int(r.scene_id), int(r.im_id), int(r.obj_id), f"{r.score:.9g}", R, t, f"{r.time_s:.6g}"]
             )
-    os.replace(tmp, path)
 
 
 def write_scores_json(
@@ -166,9 +165,7 @@ def write_scores_json(
     if extra:
         content.update(extra)
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(content, indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(content, indent=2, allow_nan=False) + "\n")
 
 
 def read_scores_json(path: str | os.PathLike[str]) -> dict[str, Any]:
