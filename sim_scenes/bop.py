@@ -859,6 +859,36 @@ class BopDataset:
         raw = self._read_png(path, np.uint16, 1)
         return (raw.astype(np.float64) * depth_scale / 1000.0).astype(np.float32)
 
+    def depth_to_pose_ratio(self, scene_id: int, im_id: int) -> float | None:
+        """Median over the image's instances of (median depth of its visible pixels) / GT ``t_z``.
+
+        About 1 (0.6-1.6 for large objects close by) when depth and ground-truth poses agree;
+        10 or 0.1 when ``depth_scale`` is off by 10x. None when no instance has 10 valid pixels.
+        """
+        depth_mm = self.depth_m(scene_id, im_id).astype(np.float64) * 1000.0
+        ratios = []
+        for inst in self.gt(scene_id, im_id, masks=True):
+            values = depth_mm[inst.mask_visib] if inst.mask_visib.shape == depth_mm.shape else np.zeros(0)
+            values = values[np.isfinite(values) & (values > 0)]
+            t_z = float(inst.t_cam_obj_mm[2])
+            if len(values) >= 10 and t_z > 0:
+                ratios.append(float(np.median(values)) / t_z)
+        return float(np.median(ratios)) if ratios else None
+
+    def check_depth_scale(self, scene_id: int, im_id: int) -> None:
+        """Raise ``BopFormatError`` when the image's depth disagrees with its ground-truth poses
+        by more than 2x (``depth_to_pose_ratio``): a wrong ``depth_scale`` in scene_camera.json
+        (BOP: depth PNG x depth_scale = mm) would put every estimate 10x too far or too near."""
+        ratio = self.depth_to_pose_ratio(scene_id, im_id)
+        if ratio is None or 0.5 <= ratio <= 2.0:
+            return
+        _, depth_scale = self.camera(scene_id, im_id)
+        raise BopFormatError(
+            f"{self.scene_dir(scene_id) / 'scene_camera.json'}: image {im_id}: the depth PNG x depth_scale "
+            f"({depth_scale:g}) puts the objects at {ratio:.3g}x their ground-truth distance (cam_t_m2c, mm); "
+            f"depth_scale should probably be {depth_scale / ratio:.3g} (depth PNG x depth_scale = mm)"
+        )
+
     def load_frame(self, scene_id: int, im_id: int) -> Frame:
         """The whole image as a ``Frame``: RGB-D, K, camera pose, instances with masks, meta.
 

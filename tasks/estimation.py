@@ -4,7 +4,13 @@ Every target instance is estimated from its ground-truth visible mask (optionall
 the paper's mask augmentations, ``waldo.augment.corrupt_mask``, to stand in for an imperfect
 detector). Template preparation is done once per object and reported apart from the
 per-instance times. Instances without an estimate keep their reason and get no row (scoring
-counts them as misses).
+counts them as misses): a ``NoEstimate``, an estimator that raised on that instance, or an
+estimate that fails ``tasks.scoring.pose_checks.pose_problem`` (NaN, not a rotation), the rule
+``score`` applies to a results CSV. Estimates whose translation looks like a unit or scale
+mistake against the observed depth (``scale_problem``) are kept, logged and counted in
+``EstimationRun.extra["scale_warnings"]``. Before an image is estimated, its depth is checked
+against the ground-truth poses (``sim_scenes.bop.BopDataset.check_depth_scale``): a dataset whose
+``depth_scale`` is off stops with an error instead of giving poses 10x away.
 """
 
 from __future__ import annotations
@@ -58,6 +64,7 @@ def estimate_dataset(
     ``only_images``: restrict to these (scene_id, im_id); ``limit``: then keep the first N images.
     """
     from sim_scenes.mesh_render import MeshRenderer
+    from tasks.scoring.pose_checks import pose_problem, scale_problem
     from tasks.scoring.recall import ScoredPose
     from waldo.templates import TemplateSettings, prepare_object_model
     from waldo.types import NoEstimate, Observation
@@ -66,6 +73,8 @@ def estimate_dataset(
         raise TasksError(f"masks={masks!r}; choose 'gt' or 'noisy'")
     if not 0.0 <= noise_level <= 1.0:
         raise TasksError(f"noise level {noise_level} is outside [0, 1]; 0 = clean masks, 1 = strongest corruption")
+    if limit is not None and (isinstance(limit, bool) or int(limit) < 1):
+        raise TasksError(f"limit={limit!r}: expected a number of images >= 1 (or no limit)")
     if masks == "noisy":
         from waldo.augment import corrupt_mask
     by_image: dict[tuple[int, int], set[int]] = defaultdict(set)
@@ -74,6 +83,8 @@ def estimate_dataset(
     images = sorted(by_image)
     if only_images is not None:
         images = [key for key in images if key in only_images]
+        if not images and by_image:
+            raise TasksError(f"{dataset.root}: none of the {len(by_image)} images with targets is among the images asked for")
     if limit is not None:
         images = images[:limit]
     if not images:
@@ -84,9 +95,20 @@ def estimate_dataset(
     rows: list[Any] = []
     reasons: Counter[str] = Counter()
     instance_times: list[float] = []
+    scale_warnings: Counter[str] = Counter()
+    first_scale_warning = ""
+    depth_checked: set[int] = set()
     n_instances = 0
+
+    def miss(reason: str, where: str, warn: bool = False) -> None:
+        reasons[reason] += 1
+        (log.warning if warn else log.info)("%s: no estimate (%s)", where, reason)
+
     with MeshRenderer() as renderer:
         for scene_id, im_id in tqdm(images, desc=desc, unit="img", disable=not progress):
+            if scene_id not in depth_checked and hasattr(dataset, "check_depth_scale"):
+                dataset.check_depth_scale(scene_id, im_id)  # once per scene: one depth_scale for all
+                depth_checked.add(scene_id)
             K, _ = dataset.camera(scene_id, im_id)
             rgb = dataset.rgb(scene_id, im_id)
             depth_m = dataset.depth_m(scene_id, im_id)
@@ -101,30 +123,57 @@ def estimate_dataset(
                     info = dataset.models_info[inst.obj_id]
                     models[inst.obj_id] = prepare_object_model(
                         dataset.model_mesh(inst.obj_id), inst.obj_id, renderer, diameter_mm=info.diameter_mm,
-                        name=info.name, settings=TemplateSettings(), cache_dir=template_cache,
+                        name=info.name, settings=TemplateSettings(), cache_dir=template_cache, progress=progress,
                     )
                     prep_s[inst.obj_id] = time.perf_counter() - t0
                 mask = inst.mask_visib
                 if masks == "noisy":
                     mask = corrupt_mask(mask, np.random.default_rng([seed, scene_id, im_id, gt_id]), noise_level)
                 obs = Observation(rgb=rgb, depth_m=depth_m, K=K, mask=mask, obj_id=inst.obj_id, scene_id=scene_id, im_id=im_id)
+                where = f"scene {scene_id} image {im_id} gt {gt_id} (obj {inst.obj_id})"
                 t0 = time.perf_counter()
-                result = estimator.estimate(obs, models[inst.obj_id])
+                try:
+                    result = estimator.estimate(obs, models[inst.obj_id])
+                except Exception as exc:  # noqa: BLE001 - one failing instance costs that instance, not the run
+                    miss(f"estimator_error: {type(exc).__name__}: {exc}", where, warn=True)
+                    continue
                 elapsed = time.perf_counter() - t0
                 if isinstance(result, NoEstimate) or not result:
-                    reason = result.reason if isinstance(result, NoEstimate) else "the estimator returned no pose"
-                    reasons[reason] += 1
-                    log.info("scene %d image %d gt %d (obj %d): no estimate (%s)", scene_id, im_id, gt_id, inst.obj_id, reason)
+                    miss(result.reason if isinstance(result, NoEstimate) else "the estimator returned no pose", where)
                     continue
+                best = result[0]
+                if not all(hasattr(best, k) for k in ("R_cam_obj", "t_cam_obj_mm", "score")):
+                    miss(f"invalid_estimate: got {type(best).__name__}, not a waldo.types.PoseEstimate", where, warn=True)
+                    continue
+                problem = pose_problem(best.R_cam_obj, best.t_cam_obj_mm)
+                if problem is None and not np.isfinite(float(best.score)):
+                    problem = f"the score is {best.score}; an estimate needs a finite confidence"
+                if problem is not None:
+                    miss(f"invalid_estimate: {problem}", where, warn=True)
+                    continue
+                scale = scale_problem(best.t_cam_obj_mm, models[inst.obj_id].diameter_mm, depth_m, mask)
+                if scale is not None:
+                    if not scale_warnings:
+                        first_scale_warning = f"{where}: {scale}"
+                        log.warning("%s: implausible translation: %s", where, scale)
+                    scale_warnings[scale.split(":")[-1].strip()] += 1
                 # model-side preparation is one-off per object (cached), reported separately
-                prep = result[0].timings_s.get("model_preparation", 0.0)
+                prep = getattr(best, "timings_s", {}).get("model_preparation", 0.0)
                 elapsed -= prep
                 prep_s[inst.obj_id] = prep_s.get(inst.obj_id, 0.0) + prep
                 image_time += elapsed
                 instance_times.append(elapsed)
-                image_rows.append((inst.obj_id, result[0]))
+                image_rows.append((inst.obj_id, best))
             for obj_id, est in image_rows:
-                rows.append(ScoredPose(scene_id, im_id, obj_id, est.score, est.R_cam_obj, est.t_cam_obj_mm, image_time))
+                rows.append(ScoredPose(scene_id, im_id, obj_id, float(est.score), est.R_cam_obj, est.t_cam_obj_mm, image_time))
+    extra: dict[str, Any] = {}
+    if scale_warnings:
+        n = sum(scale_warnings.values())
+        log.warning(
+            "%d of %d estimates have an implausible translation for the observed depth (first: %s); "
+            "pose estimates must be in mm in the OpenCV camera frame", n, len(rows), first_scale_warning,
+        )
+        extra["scale_warnings"] = {"count": n, "first": first_scale_warning, "kinds": dict(scale_warnings)}
     return EstimationRun(
         rows=rows,
         instance_times_s=instance_times,
@@ -132,6 +181,7 @@ def estimate_dataset(
         template_preparation_s=prep_s,
         n_images=len(images),
         n_instances=n_instances,
+        extra=extra,
     )
 
 

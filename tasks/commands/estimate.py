@@ -10,8 +10,14 @@ split, dropped regions; ``waldo.augment.corrupt_mask``) at severity ``--noise-le
 standing in for an imperfect detector. One row per instance (its best-ranked estimate); the
 ``time`` column is the image's total estimation time, template preparation excluded (it is done
 once per object and cached; the log reports it). Instances without an estimate (empty mask,
-no valid depth) are logged with their reason and get no row, which scoring counts as a miss.
-The resolved settings are written beside the CSV as ``<out>.config.json``.
+no valid depth, an estimator that raised on that instance, an invalid pose such as NaN or a
+non-rotation) are logged with their reason and get no row, which scoring counts as a miss.
+Estimates whose translation looks like the wrong unit for the observed depth are kept and
+reported as a warning. The resolved settings, the reasons and the warnings are written beside
+the CSV as ``<out>.config.json``.
+
+``--out`` is checked before any work: an existing results CSV is refused unless
+``--overwrite`` is given (nothing written is replaced silently).
 
 Without ``--weights``, ``waldo/weights/<preset>.pt`` is used; if it does not exist the command
 stops and says how to train it (``--weights random`` runs untrained networks, for smoke tests).
@@ -46,15 +52,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--weights", default=None, help="checkpoint .pt, or 'random' (untrained, smoke tests only)")
     parser.add_argument("--masks", choices=("gt", "noisy"), default="gt", help="target masks: ground truth or corrupted")
-    parser.add_argument("--noise-level", type=float, default=0.5, help="mask corruption severity in [0, 1] (default 0.5)")
-    parser.add_argument("--out", required=True, type=Path, help="results CSV to write")
+    parser.add_argument(
+        "--noise-level", type=float, default=None, help="mask corruption severity in [0, 1] (default 0.5; needs --masks noisy)"
+    )
+    parser.add_argument("--out", required=True, type=Path, help="results CSV to write (an existing one needs --overwrite)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out CSV and its .config.json")
     parser.add_argument("--split", default="test", help="dataset split (default: test)")
     parser.add_argument("--targets", default="all", help="target preset of the dataset: all (default), bop19, occlusion")
     parser.add_argument("--config", default=None, help="estimator config YAML/JSON (default: the method's preset)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
     parser.add_argument("--limit", type=int, default=None, help="only the first N images (for quick checks)")
     parser.add_argument("--template-cache", type=Path, default=None, help="template cache folder (default ~/.cache/waldo-bench)")
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     parser.set_defaults(handler=run)
 
 
@@ -86,6 +95,18 @@ def run(args: argparse.Namespace) -> int:
     """Handler of ``waldo-bench estimate``."""
     import os
 
+    from tasks.errors import TasksError
+
+    if args.limit is not None and args.limit < 1:
+        raise TasksError(f"--limit {args.limit}: expected a number of images >= 1 (leave it out for every image)")
+    if args.noise_level is not None and args.masks != "noisy":
+        raise TasksError(f"--noise-level {args.noise_level} applies only with --masks noisy (the masks are {args.masks!r})")
+    noise_level = 0.5 if args.noise_level is None else args.noise_level
+    if not 0.0 <= noise_level <= 1.0:
+        raise TasksError(f"--noise-level {noise_level} is outside [0, 1]; 0 = clean masks, 1 = strongest corruption")
+    from tasks.outputs import check_output_path
+
+    check_output_path(args.out, args.overwrite)
     # libgomp's spinning workers collapse under CPU contention (a 2-thread estimate went from 0.56 s
     # to 7.5 s on a shared 2-core machine); passive waiting costs nothing when the cores are free.
     # Must be set before torch loads its OpenMP runtime; an explicit user setting wins.
@@ -96,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
     from sim_scenes.bop import BopDataset
     from tasks.estimation import estimate_dataset
     from tasks.scoring.results_io import write_results_csv
+    from waldo.atomic import write_text_atomic
     from waldo.config import config_to_dict
 
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
@@ -103,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     estimator = make_estimator(args.method, args.weights, args.config, args.seed)
     cache_dir = args.template_cache / "templates" if args.template_cache else None
     run_ = estimate_dataset(
-        dataset, estimator, targets=args.targets, masks=args.masks, noise_level=args.noise_level, seed=args.seed,
+        dataset, estimator, targets=args.targets, masks=args.masks, noise_level=noise_level, seed=args.seed,
         limit=args.limit, template_cache=cache_dir, progress=not args.no_progress, desc=f"estimate {args.method}",
     )
     rows, reasons, instance_times, prep_s = run_.rows, run_.no_estimate, run_.instance_times_s, run_.template_preparation_s
@@ -117,16 +139,17 @@ def run(args: argparse.Namespace) -> int:
         "split": args.split,
         "targets": args.targets,
         "masks": args.masks,
-        "noise_level": args.noise_level if args.masks == "noisy" else 0.0,
+        "noise_level": noise_level if args.masks == "noisy" else 0.0,
         "seed": args.seed,
         "images": len(images),
         "estimates": len(rows),
         "no_estimate": dict(reasons),
+        "scale_warnings": run_.extra.get("scale_warnings"),
         "median_instance_time_s": float(np.median(instance_times)) if instance_times else None,
         "template_preparation_s": prep_s,
         "config": config_to_dict(estimator.config) if hasattr(estimator, "config") else None,
     }
-    Path(str(args.out) + ".config.json").write_text(json.dumps(resolved, indent=2))
+    write_text_atomic(Path(str(args.out) + ".config.json"), json.dumps(resolved, indent=2))
     log.info(
         "%d estimates over %d images written to %s (%d without estimate); median %.3f s per instance",
         len(rows), len(images), args.out, sum(reasons.values()), resolved["median_instance_time_s"] or float("nan"),

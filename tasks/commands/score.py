@@ -4,7 +4,14 @@
 
 A ``.csv`` results file is scored as 6D poses (``tasks.scoring.recall``); a ``.json`` file as
 BOP COCO-style detections (``tasks.scoring.detection``). Prints a per-decile table and writes the
-scores JSON (default: next to the results file, ``<results>.scores.json``).
+scores JSON, by default next to the results file: ``<results>.scores.json`` for the default
+preset ``uar``, ``<results>.<preset>.scores.json`` for the others, so scoring the same results
+with another preset never replaces earlier scores. An existing scores file (default or ``--out``)
+is refused unless ``--overwrite`` is given.
+
+Translations are checked against the ground truth: when they are consistently 10x or 1000x off
+(a CSV in centimetres or metres) a warning names the likely unit, in the log and in the scores
+JSON (``warnings``).
 """
 
 from __future__ import annotations
@@ -29,7 +36,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--dataset", required=True, type=Path, help="BOP dataset root (holds models/ and the split)"
     )
     parser.add_argument("--results", required=True, type=Path, help="results CSV (poses) or detections JSON")
-    parser.add_argument("--out", type=Path, default=None, help="scores JSON (default: <results>.scores.json)")
+    parser.add_argument(
+        "--out", type=Path, default=None,
+        help="scores JSON (default: <results>.scores.json, or <results>.<preset>.scores.json for another preset)",
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing scores JSON")
     parser.add_argument(
         "--preset",
         choices=("uar", "bop19", "occlusion"),
@@ -97,16 +108,62 @@ def _is_detections_file(path: Path) -> bool:
     return head[:1] in (b"[", b"{")
 
 
+def default_scores_path(results: Path, preset: str) -> Path:
+    """``<results>.scores.json`` for ``uar``, ``<results>.<preset>.scores.json`` for another preset."""
+    suffix = ".scores.json" if preset == "uar" else f".{preset}.scores.json"
+    return results.with_name(results.name + suffix)
+
+
+def translation_unit_warnings(dataset: Any, rows: list[Any], where: str) -> list[str]:
+    """Warnings (also logged) when the rows' translations are consistently off the ground truth's
+    by a unit factor: each row is compared with the nearest ground-truth instance of its object
+    in its image; a median ratio |t| / |t_gt| outside [0.5, 2] names the likely unit."""
+    import logging
+
+    import numpy as np
+
+    from tasks.scoring.pose_checks import unit_hint
+
+    gt_cache: dict[tuple[int, int], list[Any]] = {}
+    ratios = []
+    for row in rows:
+        key = (int(row.scene_id), int(row.im_id))
+        if key not in gt_cache:
+            try:
+                gt_cache[key] = dataset.gt(*key, masks=False)
+            except Exception:  # noqa: BLE001 - an image the dataset lacks is the scorer's to report
+                gt_cache[key] = []
+        norms = [float(np.linalg.norm(g.t_cam_obj_mm)) for g in gt_cache[key] if int(g.obj_id) == int(row.obj_id)]
+        t = float(np.linalg.norm(row.t_cam_obj_mm))
+        if norms and t > 0:
+            gt_norm = min(norms, key=lambda n: abs(np.log(max(t, 1e-9) / max(n, 1e-9))))
+            if gt_norm > 0:
+                ratios.append(t / gt_norm)
+    if len(ratios) == 0:
+        return []
+    ratio = float(np.median(ratios))
+    if 0.5 <= ratio <= 2.0:
+        return []
+    message = (
+        f"{where}: the translations are {ratio:.3g}x the ground truth's distance (median over {len(ratios)} rows): "
+        f"{unit_hint(ratio)}; BOP results are in mm"
+    )
+    logging.getLogger(__name__).warning(message)
+    return [message]
+
+
 def run(args: argparse.Namespace) -> int:
     """Handler of ``waldo-bench score``; returns the exit code."""
     from sim_scenes.bop import BopDataset
     from tasks.errors import ResultsFormatError
+    from tasks.outputs import check_output_path
     from tasks.scoring.results_io import read_results_csv, write_scores_json
 
     if not args.results.is_file():
         raise ResultsFormatError(f"{args.results}: results file does not exist")
+    out = args.out if args.out is not None else default_scores_path(args.results, args.preset)
+    check_output_path(out, args.overwrite)
     dataset = BopDataset(args.dataset, split=args.split)
-    out = args.out if args.out is not None else args.results.with_name(args.results.name + ".scores.json")
     settings = {
         "dataset": str(args.dataset),
         "split": args.split,
@@ -132,7 +189,14 @@ def run(args: argparse.Namespace) -> int:
         from tasks.scoring.recall import score_dataset
 
         rows = read_results_csv(args.results, known_obj_ids=dataset.models_info)
+        for scene_id in dataset.scene_ids():  # VSD reads the depth: a wrong depth_scale would skew it
+            image_ids = dataset.image_ids(scene_id)
+            if image_ids:
+                dataset.check_depth_scale(scene_id, image_ids[0])
+        warnings = translation_unit_warnings(dataset, rows, str(args.results))
         scores = score_dataset(dataset, rows, preset=args.preset, progress=not args.no_progress).to_json()
+        if warnings:
+            scores["warnings"] = warnings
         table = format_pose_table(scores)
     settings["seconds"] = round(time.perf_counter() - start, 3)
     write_scores_json(out, scores, extra={"run": settings})

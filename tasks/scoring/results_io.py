@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from tasks.errors import ResultsFormatError
+from tasks.scoring.pose_checks import METRES_SUSPECT_MM, R_TOLERANCE
 from tasks.scoring.recall import PoseScores, ScoredPose
 from waldo.atomic import atomic_open, write_text_atomic
 
@@ -48,10 +49,6 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 RESULTS_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
-#: Largest |R R^T - I| entry accepted (BOP results are often written with 6-8 digits).
-R_TOLERANCE = 1e-3
-#: |t| below this (mm) looks like a translation written in metres.
-METRES_SUSPECT_MM = 5.0
 
 
 def _numbers(text: str, count: int, what: str, where: str) -> np.ndarray:
