@@ -332,10 +332,30 @@ class _InstanceRunner:
             return None, None, None, "no_estimate", result.reason, {"total": wall, **result.timings_s}, extra
         if not result:
             return None, None, None, "no_estimate", "the estimator returned no pose", {"total": wall}, extra
+        from tasks.scoring.pose_checks import pose_problem, scale_problem
+
         best = result[0]
-        extra.setdefault("hypotheses", [(e.R_cam_obj, e.t_cam_obj_mm) for e in result[1:]])
-        timings = {"total": wall, **{k: float(v) for k, v in best.timings_s.items()}}
-        return np.asarray(best.R_cam_obj), np.asarray(best.t_cam_obj_mm), float(best.score), "ok", "", timings, extra
+        # the rules `score` applies to a results CSV, at the source: a bad estimate is a miss with its
+        # reason (a NaN pose used to end the sweep in the scorer)
+        problem = pose_problem(getattr(best, "R_cam_obj", None), getattr(best, "t_cam_obj_mm", None))
+        if problem is None:
+            try:
+                score = float(best.score)
+            except (AttributeError, TypeError, ValueError):
+                score = math.nan
+            if not math.isfinite(score):
+                problem = f"the score is {getattr(best, 'score', None)!r}; an estimate needs a finite confidence"
+        if problem is not None:
+            logger.warning("%s on %s: invalid estimate (%s), recorded as a miss", method, observation.obj_id, problem)
+            return None, None, None, "invalid_estimate", problem, {"total": wall}, extra
+        extra.setdefault("hypotheses", [(e.R_cam_obj, e.t_cam_obj_mm) for e in result[1:]
+                                        if pose_problem(getattr(e, "R_cam_obj", None), getattr(e, "t_cam_obj_mm", None)) is None])
+        timings = {"total": wall, **{k: float(v) for k, v in getattr(best, "timings_s", {}).items()}}
+        # a unit or scale mistake is scored as given, with the warning as the record's reason
+        reason = scale_problem(best.t_cam_obj_mm, model.diameter_mm, observation.depth_m, observation.mask) or ""
+        if reason:
+            logger.warning("%s on %s: implausible translation: %s", method, observation.obj_id, reason)
+        return np.asarray(best.R_cam_obj), np.asarray(best.t_cam_obj_mm), score, "ok", reason, timings, extra
 
     def _score(self, R: np.ndarray, t: np.ndarray, score: float, frame: Any, obj_id: int) -> dict[str, Any]:
         from tasks.scoring import pose_correctness
@@ -532,13 +552,22 @@ def summarize_records(records: Iterable[Mapping[str, Any]], methods: Sequence[st
 
 
 def _check_resume(out: Path, config: SweepConfig) -> None:
+    """Refuse a folder holding records of a sweep with other outcome settings; a folder whose saved
+    settings have no records yet (an earlier start that failed) takes the new settings."""
     saved_path = out / "sweep_config.json"
     if not saved_path.exists():
         return
     import json
 
-    saved = json.loads(saved_path.read_text(encoding="utf-8"))
-    theirs = SweepConfig.from_dict(saved).outcome_fields()
+    records = out / "records.jsonl"
+    if not records.is_file() or not records.read_bytes().strip():
+        logger.info("%s: no records yet; the saved settings are replaced by this run's", out)
+        return
+    try:
+        saved = json.loads(saved_path.read_text(encoding="utf-8"))
+        theirs = SweepConfig.from_dict(saved).outcome_fields()
+    except (json.JSONDecodeError, TasksError) as exc:
+        raise TasksError(f"{saved_path} is unreadable ({exc}); it belongs to the records beside it: choose another --out") from exc
     mine = config.outcome_fields()
     if theirs != mine:
         diff = {k: (theirs[k], mine[k]) for k in mine if theirs.get(k) != mine[k]}
@@ -548,15 +577,29 @@ def _check_resume(out: Path, config: SweepConfig) -> None:
         )
 
 
+def validate_sweep(config: SweepConfig) -> list[str]:
+    """Everything a sweep needs, checked before its folder is claimed: the object pool, every
+    method (a plug-in imports, a learned method's weights load), the grasp planner. Returns the pool."""
+    pool = default_pool(config)
+    for method in config.methods:
+        from tasks.methods import build_estimator
+
+        build_estimator(method, config.weights.get(method), seed=config.seed)  # raises naming the problem
+    _grasp_planner(config.grasp_planner)  # every worker loads it
+    return pool
+
+
 def run_sweep(config: SweepConfig, out_dir: str | os.PathLike[str], progress: bool = True) -> dict[str, Any]:
     """Run (or resume) a sweep; writes every output under ``out_dir`` and returns the summary."""
     from tasks.report import markdown_report, write_plots
 
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise TasksError(f"--out {out} is a file; a sweep writes a folder")
+    pool = validate_sweep(config)  # before the folder is claimed: a failed start leaves no settings behind
     out.mkdir(parents=True, exist_ok=True)
     _check_resume(out, config)
     write_json_atomic(out / "sweep_config.json", config.to_dict())
-    pool = default_pool(config)
     tasks = plan_instances(config, pool)
     store = RecordStore(out / "records.jsonl")
     wanted = list(config.methods) + ([ORACLE] if config.pick else [])

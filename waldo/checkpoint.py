@@ -78,7 +78,9 @@ def load_checkpoint(
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises several types for corrupt/unsafe files
-        raise WeightsError(f"checkpoint {path} cannot be read with weights_only=True ({type(exc).__name__}: {exc})") from exc
+        # WeightsError replaces torch's advice to retry with weights_only=False (which runs code);
+        # `from None`: a traceback must not show it either
+        raise WeightsError(f"checkpoint {path} cannot be read ({type(exc).__name__}: {exc})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise WeightsError(f"{path} is not a {FORMAT} checkpoint; save it with waldo.checkpoint.save_checkpoint")
     try:
