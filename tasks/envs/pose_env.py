@@ -302,7 +302,10 @@ class OccludedPoseEnv(OccludedSceneEnv):
     this instance would add to AR when matched (``tasks.scoring.pose_correctness``). success =
     correctness >= 0.5. ``info`` holds ``vsd_errors`` (10,), ``mssd_mm``, ``mspd_px``, ``ar_vsd``,
     ``ar_mssd``, ``ar_mspd``, ``correctness``. A malformed action (NaN, non-orthonormal ``R``,
-    ``t`` beyond 10 m) ends the episode with reward 0 and the reason in ``info["reason"]``.
+    ``t`` beyond 10 m) ends the episode with reward 0 and the reason in ``info["reason"]``. A
+    translation that looks like a unit or scale mistake (``|t|`` < 5 mm, ``t_z`` far from the
+    target's observed depth, ``|t|`` below the object's diameter) is scored as given, with
+    ``info["reason"]`` = ``"implausible_translation: ..."`` naming the likely unit.
     """
 
     def __init__(self, **kwargs: Any) -> None:
@@ -345,10 +348,18 @@ class OccludedPoseEnv(OccludedSceneEnv):
             self._renderer,
         )
         correctness = float(result.correctness)
+        # a unit or scale mistake (t in metres, t_z far from the target's observed depth) is scored
+        # as given but named, instead of a silent reward 0
+        from tasks.scoring.pose_checks import scale_problem
+
+        diameter = float(self._scoring_model(int(target.obj_id)).diameter_mm)
+        warning = scale_problem(t, diameter, self.frame.depth_m, target.mask_visib)
+        if warning:
+            logger.warning("OccludedPose-v0: implausible translation: %s", warning)
         return {
             "success": correctness >= 0.5,
             "reward": correctness,
-            "reason": "",
+            "reason": f"implausible_translation: {warning}" if warning else "",
             "correctness": correctness,
             "vsd_errors": np.asarray(result.vsd_errors, dtype=np.float64),
             "mssd_mm": float(result.mssd_mm),

@@ -203,3 +203,17 @@ def test_pose_reward_falls_with_the_error(library):
     assert 0.0 < reward < 1.0
     assert step_info["vsd_errors"].shape == (10,)
     env.close()
+
+
+def test_pose_in_metres_or_centimetres_is_named_not_silent(library):
+    env = _make(tasks.POSE_ENV_ID, library)
+    _, info = env.reset(seed=6)
+    R, t = info["R_cam_obj"], info["t_cam_obj_mm"]
+    for scale, unit in ((0.001, "metres"), (0.1, "centimetres")):
+        env.reset(seed=6)
+        _, reward, _, _, step_info = env.step({"R": R, "t_mm": t * scale, "score": np.array([1.0])})
+        assert reward == 0.0
+        assert step_info["reason"].startswith("implausible_translation") and unit in step_info["reason"], step_info["reason"]
+    env.reset(seed=6)
+    assert env.step({"R": R, "t_mm": t, "score": np.array([1.0])})[4]["reason"] == ""
+    env.close()
