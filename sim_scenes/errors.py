@@ -9,6 +9,7 @@ __all__ = [
     "OcclusionRequestError",
     "BopFormatError",
     "RenderError",
+    "gl_context_error",
 ]
 
 
@@ -37,3 +38,16 @@ class BopFormatError(SimScenesError, ValueError):
 
 class RenderError(SimScenesError, ValueError):
     """A render request MuJoCo cannot honour: bad intrinsics (fx != fy), pose, or image size."""
+
+
+def gl_context_error(exc: BaseException) -> RenderError:
+    """The error for an OpenGL context MuJoCo could not create (e.g. an inherited ``MUJOCO_GL=glfw``
+    on a machine without a display), naming the backends that work headless."""
+    import os
+
+    backend = os.environ.get("MUJOCO_GL", "")
+    return RenderError(
+        f"MuJoCo could not create an OpenGL context with MUJOCO_GL={backend!r} ({type(exc).__name__}: {exc}). "
+        "Headless rendering needs MUJOCO_GL=egl (GPU or Mesa EGL) or MUJOCO_GL=osmesa (software), set before "
+        "Python starts, e.g. `MUJOCO_GL=egl waldo-bench ...`"
+    )

@@ -44,7 +44,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must precede the first `i
 import mujoco  # noqa: E402
 
 from sim_scenes.conventions import MM_PER_M, T_world_cam_to_mujoco_cam  # noqa: E402
-from sim_scenes.errors import MeshError, RenderError  # noqa: E402
+from sim_scenes.errors import MeshError, RenderError, gl_context_error  # noqa: E402
 
 __all__ = ["MeshRenderer", "mesh_content_hash"]
 
@@ -360,11 +360,16 @@ class MeshRenderer:
         return compiled
 
     def _ensure_context(self, compiled: _CompiledMesh, width: int, height: int) -> mujoco.MjrContext:
-        if self._gl_context is None:
-            from mujoco.rendering.classic.gl_context import GLContext
+        first = self._gl_context is None
+        try:
+            if first:
+                from mujoco.rendering.classic.gl_context import GLContext
 
-            self._gl_context = GLContext(64, 64)  # rendering goes to each model's offscreen FBO
-        self._gl_context.make_current()
+                self._gl_context = GLContext(64, 64)  # rendering goes to each model's offscreen FBO
+            self._gl_context.make_current()
+        except Exception as exc:  # e.g. an inherited MUJOCO_GL=glfw without a display
+            self._gl_context = None
+            raise gl_context_error(exc) from exc
         bw, bh = compiled.buffer_wh
         if compiled.context is None or width > bw or height > bh:
             if compiled.context is not None:
@@ -372,7 +377,10 @@ class MeshRenderer:
             bw, bh = max(width, bw, 64), max(height, bh, 64)
             compiled.model.vis.global_.offwidth = bw
             compiled.model.vis.global_.offheight = bh
-            compiled.context = mujoco.MjrContext(compiled.model, mujoco.mjtFontScale.mjFONTSCALE_100)
+            try:
+                compiled.context = mujoco.MjrContext(compiled.model, mujoco.mjtFontScale.mjFONTSCALE_100)
+            except mujoco.FatalError as exc:
+                raise gl_context_error(exc) from exc
             compiled.context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
             compiled.buffer_wh = (bw, bh)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, compiled.context)

@@ -1152,8 +1152,13 @@ def _load_custom(path: Path, unit_m: float, unit: str, rgba: tuple[float, float,
         loaded = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many parser-specific types
         raise MeshError(f"{path} cannot be read as a mesh ({type(exc).__name__}: {exc}); re-export it as OBJ, STL or PLY") from exc
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0 or len(loaded.vertices) < 4:
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise MeshError(f"{path} contains no triangles; export the object as a triangle mesh (OBJ, STL or PLY)")
+    if len(loaded.faces) < 4 or len(loaded.vertices) < 4:
+        raise MeshError(
+            f"{path} has only {len(loaded.faces)} triangle(s) on {len(loaded.vertices)} vertices: a flat sheet, not a "
+            "solid object; a pose-estimation object needs a closed surface (at least a tetrahedron)"
+        )
     vertices = np.asarray(loaded.vertices, dtype=np.float64)
     if not np.all(np.isfinite(vertices)):
         raise MeshError(f"{path} has non-finite (NaN/inf) vertex coordinates; repair or re-export the mesh")

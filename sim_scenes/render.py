@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -27,7 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sim_scenes.conventions import T_world_cam_to_mujoco_cam, invert_T, project_points
-from sim_scenes.errors import SimScenesError
+from sim_scenes.errors import SimScenesError, gl_context_error
 from sim_scenes.objects import ObjectAsset
 
 __all__ = [
@@ -150,9 +151,12 @@ class SceneRenderer:
         self.max_width, self.max_height = int(max_width), int(max_height)
         self.model, self._handles = _build_model(list(assets), self.max_width, self.max_height)
         self.data = mujoco.MjData(self.model)
-        self._gl = mujoco.GLContext(self.max_width, self.max_height)
-        self._gl.make_current()
-        self._context = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        try:
+            self._gl = mujoco.GLContext(self.max_width, self.max_height)
+            self._gl.make_current()
+            self._context = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        except Exception as exc:  # mujoco.FatalError, GLFW/EGL errors: name the backend and the fix
+            raise gl_context_error(exc) from exc
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR  # reversed Z: near 1, far 0
         self._scene = mujoco.MjvScene(self.model, maxgeom=max(64, 4 * len(assets) + 16))
@@ -521,7 +525,9 @@ def _build_model(assets: list[ObjectAsset], max_w: int, max_h: int) -> tuple[muj
     cam.name = "cv"
     cam.fovy = 45.0
 
-    for asset in tqdm(assets, desc="render model", unit="obj", disable=len(assets) < 10):
+    # WALDO_BENCH_NO_PROGRESS=1 (set by `waldo-bench ... --no-progress`, inherited by workers) hides it
+    quiet = os.environ.get("WALDO_BENCH_NO_PROGRESS", "") not in ("", "0")
+    for asset in tqdm(assets, desc="render model", unit="obj", disable=quiet or len(assets) < 10):
         rm = asset.render_mesh
         mesh = spec.add_mesh()
         mesh.name = f"{asset.name}_mesh"

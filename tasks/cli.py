@@ -45,6 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    quiet_before = os.environ.get("WALDO_BENCH_NO_PROGRESS")
+    if getattr(args, "no_progress", False):
+        # every bar, including those deep in the libraries ("render model", "rendering templates")
+        # and in spawned workers, which inherit the environment; restored when the command ends
+        os.environ["WALDO_BENCH_NO_PROGRESS"] = "1"
     from sim_scenes.errors import SimScenesError
     from waldo.errors import WaldoError
 
@@ -63,6 +68,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"waldo-bench {args.command}: interrupted; completed outputs are kept, rerun to resume", file=sys.stderr)
         return 130
+    finally:
+        if quiet_before is None:
+            os.environ.pop("WALDO_BENCH_NO_PROGRESS", None)
+        else:
+            os.environ["WALDO_BENCH_NO_PROGRESS"] = quiet_before
 
 
 if __name__ == "__main__":

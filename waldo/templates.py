@@ -139,10 +139,22 @@ def mesh_diameter_mm(mesh: trimesh.Trimesh) -> float:
     return float(np.sqrt(d2.max()))
 
 
+def _progress_default(progress: bool | None) -> bool:
+    """``progress``, or when None: on unless ``WALDO_BENCH_NO_PROGRESS`` is set (``--no-progress``
+    sets it, and spawned workers inherit it)."""
+    if progress is not None:
+        return bool(progress)
+    return os.environ.get("WALDO_BENCH_NO_PROGRESS", "") in ("", "0")
+
+
 def render_templates(
-    mesh: trimesh.Trimesh, renderer: TemplateRenderer, diameter_mm: float, settings: TemplateSettings
+    mesh: trimesh.Trimesh,
+    renderer: TemplateRenderer,
+    diameter_mm: float,
+    settings: TemplateSettings,
+    progress: bool | None = None,
 ) -> tuple[TemplateView, ...]:
-    """Render the 42 views (RGB, depth, mask) of ``mesh`` (model frame, mm)."""
+    """Render the 42 views (RGB, depth, mask) of ``mesh`` (model frame, mm); ``progress`` shows a bar."""
     radius = 0.5 * diameter_mm
     distance = settings.distance_radii * radius
     size = settings.image_px
@@ -151,7 +163,11 @@ def render_templates(
     directions = icosphere_view_directions()[: settings.n_views]
     Rs, ts = view_poses(directions, distance)
     views = []
-    for R, t in tqdm(list(zip(Rs, ts, strict=True)), desc="rendering templates", leave=False, unit="view"):
+    views_iter = tqdm(
+        list(zip(Rs, ts, strict=True)), desc="rendering templates", leave=False, unit="view",
+        disable=not _progress_default(progress),
+    )
+    for R, t in views_iter:
         rgb, depth_m, mask = renderer.render(mesh, K, R, t, size, size)
         views.append(
             TemplateView(
@@ -280,11 +296,13 @@ def prepare_object_model(
     settings: TemplateSettings | None = None,
     cache_dir: Path | str | None = None,
     use_cache: bool = True,
+    progress: bool | None = None,
 ) -> ObjectModel:
     """Templates + model cloud for ``mesh_mm`` (BOP model frame, mm), from the disk cache if present.
 
     ``diameter_mm`` defaults to the mesh's vertex diameter. The cache file is
     ``<cache_dir>/<mesh hash>_<settings hash>.npz``; pass ``use_cache=False`` to bypass it.
+    ``progress``: the rendering bar (None: on unless ``WALDO_BENCH_NO_PROGRESS`` is set).
     """
     settings = settings or TemplateSettings()
     if len(mesh_mm.vertices) == 0 or len(mesh_mm.faces) == 0:
@@ -302,7 +320,7 @@ def prepare_object_model(
         if cached.obj_id == obj_id:
             return cached
         return ObjectModel(**{**cached.__dict__, "obj_id": obj_id, "name": name or cached.name})
-    templates = render_templates(mesh_mm, renderer, diameter, settings)
+    templates = render_templates(mesh_mm, renderer, diameter, settings, progress=progress)
     rng = np.random.default_rng(settings.seed)
     points, normals, rgb, view = model_points_from_templates(templates, settings.n_points, settings.points_per_view, rng)
     model = ObjectModel(

@@ -160,3 +160,10 @@ def test_add_mesh_bad_inputs(library, tmp_path):
     (tmp_path / "model.fbx").write_text("x")
     with pytest.raises(MeshError, match="unsupported mesh format"):
         library.add_mesh(tmp_path / "model.fbx")
+
+
+def test_a_one_triangle_mesh_is_named_for_what_it_is(library, tmp_path):
+    trimesh.Trimesh(vertices=[[0, 0, 0], [50, 0, 0], [0, 50, 0]], faces=[[0, 1, 2]]).export(tmp_path / "one.ply")
+    with pytest.raises(MeshError, match="only 1 triangle") as info:
+        library.add_mesh(tmp_path / "one.ply", unit="mm")
+    assert "no triangles" not in str(info.value)

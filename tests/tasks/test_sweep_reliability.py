@@ -76,10 +76,14 @@ def test_bad_weights_do_not_claim_the_folder(tmp_path, capsys):
     assert not (out / "sweep_config.json").exists()
 
 
-def test_a_folder_without_records_takes_new_settings(tmp_path):
+def test_a_folder_without_records_takes_new_settings_and_no_progress_means_no_bars(tmp_path, capsys):
     out = tmp_path / "run"
     out.mkdir()
     (out / "sweep_config.json").write_text(json.dumps(SweepConfig(methods=(USER_ESTIMATOR,), seed=5).to_dict()))
-    config = SweepConfig(methods=(USER_ESTIMATOR,), deciles=(9,), per_decile=1, **SMALL)
-    run_sweep(config, out, progress=False)  # the saved seed differs, but nothing was recorded under it
-    assert json.loads((out / "sweep_config.json").read_text())["seed"] == config.seed
+    # the saved seed differs, but nothing was recorded under it
+    code = main(["sweep", "--methods", USER_ESTIMATOR, "--deciles", "9", "--per-decile", "1", "--objects", "005_tomato_soup_can",
+                 "--width", "160", "--height", "120", "--distractors", "1", "--workers", "1", "--no-progress", "--out", str(out)])
+    assert code == 0
+    assert json.loads((out / "sweep_config.json").read_text())["seed"] == 0
+    err = capsys.readouterr().err
+    assert "render model" not in err and "rendering templates" not in err and "sweep:" not in err
