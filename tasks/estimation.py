@@ -138,6 +138,10 @@ def estimate_dataset(
                     miss(f"estimator_error: {type(exc).__name__}: {exc}", where, warn=True)
                     continue
                 elapsed = time.perf_counter() - t0
+                if not isinstance(result, NoEstimate | list | tuple):
+                    miss(f"invalid_estimate: the estimator returned a {type(result).__name__}, "
+                         "not a list of PoseEstimates or a NoEstimate", where, warn=True)
+                    continue
                 if isinstance(result, NoEstimate) or not result:
                     miss(result.reason if isinstance(result, NoEstimate) else "the estimator returned no pose", where)
                     continue

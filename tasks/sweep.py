@@ -330,6 +330,9 @@ class _InstanceRunner:
                      "hypotheses": list(diag.hypotheses)}
         if isinstance(result, NoEstimate):
             return None, None, None, "no_estimate", result.reason, {"total": wall, **result.timings_s}, extra
+        if not isinstance(result, Sequence) or isinstance(result, str):
+            problem = f"the estimator returned a {type(result).__name__}, not a list of PoseEstimates or a NoEstimate"
+            return None, None, None, "invalid_estimate", problem, {"total": wall}, extra
         if not result:
             return None, None, None, "no_estimate", "the estimator returned no pose", {"total": wall}, extra
         from tasks.scoring.pose_checks import pose_problem, scale_problem

@@ -79,6 +79,7 @@ def plugins(monkeypatch):
     module.Flaky = type("Flaky", (_Plugin,), {"fail_first": True})
     module.Metres = type("Metres", (_Plugin,), {"scale": 0.001})
     module.Centroid = CentroidEstimator
+    module.Bare = type("Bare", (_Plugin,), {"estimate": lambda self, obs, model: _Plugin.estimate(self, obs, model)[0]})
     monkeypatch.setitem(sys.modules, "issue13_plugins", module)
     return module
 
@@ -102,6 +103,13 @@ def test_a_nan_pose_is_a_miss_with_its_reason_and_the_csv_scores(dataset, tmp_pa
     reasons = json.loads((tmp_path / "r.csv.config.json").read_text())["no_estimate"]
     assert list(reasons) == ["invalid_estimate: the pose contains NaN or inf"] and sum(reasons.values()) == 2
     assert main(["score", "--dataset", str(dataset), "--results", str(out), "--no-progress"]) == 0
+
+
+def test_a_bare_estimate_instead_of_a_list_is_a_miss(dataset, tmp_path, plugins):
+    out = tmp_path / "r.csv"
+    assert _estimate(dataset, out, "issue13_plugins:Bare") == 0
+    reasons = json.loads((tmp_path / "r.csv.config.json").read_text())["no_estimate"]
+    assert [r.split(":")[0] for r in reasons] == ["invalid_estimate"] and "PoseEstimate" in next(iter(reasons))
 
 
 def test_a_plugin_in_metres_is_named(dataset, tmp_path, plugins, caplog):
