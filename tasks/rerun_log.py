@@ -1,35 +1,56 @@
 """Rerun recordings of sweeps: what a user opens with ``rerun PATH.rrd``.
 
-Entity layout (3D in metres, world z up; the camera subtree is in the OpenCV camera frame):
+The entity layout and the default blueprint are in ``tasks.rerun_blueprint``. One ``instance``
+timeline step per scene, numbered by the scene's place in the sweep's plan (a resumed run's
+recording continues the numbering instead of starting again at 0), with every method of the
+scene at that step under ``/world/<method>``. Scene data (RGB, depth, segmentation, ground
+truth, camera) is logged once per scene. Workers finish out of order; ``SweepRecorder.expect``
++ ``submit`` log scenes in plan order anyway.
 
-* ``/world/camera`` — camera pose (Transform3D) and ``Pinhole`` (RDF = OpenCV).
-* ``/world/camera/image/{rgb,depth,segmentation}`` — the frame; segmentation has an
-  annotation context naming the objects.
-* ``/world/camera/observation`` — observation points coloured by background probability.
-* ``/world/camera/object_gt`` and ``/world/camera/object_est`` — the model at both poses.
-* ``/world/camera/hypotheses/<k>`` — the K coarse hypotheses as transformed model points.
-* ``/world/gripper/trajectory`` — the gripper's path during a pick.
-* ``/deciles/<method>/<metric>`` — per-decile scalars on the ``decile`` timeline.
+Each object model is logged once, static, decimated with a quadric simplifier, with vertex
+normals; each step only moves it (``InstancePoses3D``). A model that is not in the current
+scene gets a zero-scale pose: rerun has no time-varying visibility for data
+(``EntityBehavior`` only acts in blueprints) and a temporal ``Clear`` cannot clear static data.
 
-Reading back goes through ``recorded_entity_paths`` only: rerun's read API has moved often.
+Reading back goes through ``read_recording`` / ``recorded_entity_paths`` only: rerun's read API
+has moved often.
 """
 
 from __future__ import annotations
 
+import logging
 import os
-from collections.abc import Iterable, Sequence
+import subprocess
+import sys
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
-__all__ = ["InstanceLog", "SweepRecorder", "recorded_entity_paths"]
+from tasks import rerun_blueprint as bp
 
-_GT_RGBA = (40, 200, 80, 160)
-_EST_RGBA = (230, 60, 40, 200)
-_MAX_MESH_FACES = 4000
+__all__ = [
+    "InstanceLog",
+    "RecordingContents",
+    "SweepRecorder",
+    "optimize_recording",
+    "prepare_mesh",
+    "read_recording",
+    "recorded_entity_paths",
+]
+
+logger = logging.getLogger(__name__)
+
+_MAX_MESH_FACES = 3000
+_HYPOTHESIS_POINTS = 200
+# far-plane pixels (no surface hit) read ~20 m; anything beyond this is not the table scene
+_MAX_DEPTH_M = 3.0
+# viridis at 0, 0.25, 0.5, 0.75, 1
+_VIRIDIS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -39,6 +60,10 @@ class InstanceLog:
     Poses are OpenCV camera frame with translation in mm; ``T_world_cam_mm`` likewise.
     ``obs_points_cam_mm`` (N, 3) with optional ``obs_prob_bg`` (N,) in [0, 1].
     ``hypotheses``: list of (R (3,3), t_mm (3,)). ``gripper_path_world_m``: (T, 3).
+    ``instance_index`` is the scene's place in the plan (the ``instance`` time). The scene
+    fields (rgb ... ``visib_fract``) are read from the first item of a scene. ``metrics``:
+    e.g. ``correctness``, ``mssd_mm``, ``mspd_px``, ``vsd`` (shown in the label); ``pick``:
+    the sweep's pick record (``success``, ``reason``, ...).
     """
 
     instance_index: int
@@ -60,106 +85,329 @@ class InstanceLog:
     hypotheses: Sequence[tuple[np.ndarray, np.ndarray]] = field(default_factory=tuple)
     gripper_path_world_m: np.ndarray | None = None
     label: str = ""
+    instance_id: str = ""
+    model_name: str = ""
+    visib_fract: float | None = None
+    status: str = ""
+    reason: str = ""
+    metrics: Mapping[str, float | None] = field(default_factory=dict)
+    pick: Mapping[str, Any] | None = None
 
 
-def _blueprint() -> rrb.Blueprint:
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(name="scene", origin="/world"),
-            rrb.Vertical(
-                rrb.Spatial2DView(name="camera", origin="/world/camera/image"),
-                rrb.TimeSeriesView(name="recall per decile", origin="/deciles"),
-            ),
-            column_shares=[3, 2],
-        ),
-        collapse_panels=True,
-    )
+@dataclass
+class _Model:
+    vertices_m: np.ndarray  # model frame, metres
+    faces: np.ndarray
+    normals: np.ndarray
+    sample_m: np.ndarray  # a few hundred vertices for the hypotheses
 
 
-def _decimate(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Keep recordings small: subsample faces of big meshes (visual aid only)."""
-    if len(faces) <= _MAX_MESH_FACES:
-        return vertices, faces
-    step = int(np.ceil(len(faces) / _MAX_MESH_FACES))
-    return vertices, faces[::step]
+def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, max_faces: int = _MAX_MESH_FACES) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices, faces, vertex_normals): quadric-decimated to ``max_faces`` (Open3D), without
+    unreferenced vertices; the normals are area-weighted face normals."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) > max_faces:
+        try:
+            import open3d as o3d
+
+            mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32)))
+            mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=int(max_faces))
+            mesh.remove_degenerate_triangles()
+            mesh.remove_duplicated_triangles()
+            v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles, dtype=np.int64)
+        except ImportError as exc:  # open3d needs libusb at import time (README)
+            logger.warning("open3d unavailable (%s): logging the full mesh", exc)
+    used = np.zeros(len(v), dtype=bool)
+    used[f.reshape(-1)] = True
+    remap = np.cumsum(used) - 1
+    v, f = v[used], remap[f]
+    face_n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 x area
+    normals = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(normals, f[:, k], face_n)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = np.divide(normals, length, out=np.tile([[0.0, 0.0, 1.0]], (len(v), 1)), where=length > 0)
+    return v, f, normals
+
+
+def _colormap(values: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Viridis over the values' own range (a narrow span would otherwise be one colour)."""
+    lo, hi = float(np.min(values)), float(np.max(values))
+    x = np.zeros(len(values)) + 0.5 if hi - lo < 1e-9 else (values - lo) / (hi - lo)
+    stops = np.linspace(0.0, 1.0, len(_VIRIDIS))
+    rgb = np.stack([np.interp(x, stops, _VIRIDIS[:, c]) for c in range(3)], axis=1)
+    return rgb.astype(np.uint8), lo, hi
+
+
+def _pose_m(T_world_cam_mm: np.ndarray, R: np.ndarray, t_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """world_from_object (rotation, translation in m) from a camera-frame pose."""
+    T = np.asarray(T_world_cam_mm, dtype=np.float64)
+    R_w = T[:3, :3] @ np.asarray(R, dtype=np.float64)
+    t_w = (T[:3, :3] @ np.asarray(t_mm, dtype=np.float64).reshape(3) + T[:3, 3]) / 1000.0
+    return R_w, t_w
+
+
+def _cam_points_to_world_m(T_world_cam_mm: np.ndarray, pts_cam_mm: np.ndarray) -> np.ndarray:
+    T = np.asarray(T_world_cam_mm, dtype=np.float64)
+    return (np.asarray(pts_cam_mm, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]) / 1000.0
+
+
+def _fmt(value: Any, spec: str = ".2f") -> str:
+    return "–" if value is None else format(float(value), spec)
 
 
 class SweepRecorder:
-    """Writes one ``.rrd`` file for a sweep; one ``instance`` timeline step per logged instance."""
+    """Writes one ``.rrd`` file for a sweep; one ``instance`` timeline step per scene.
 
-    def __init__(self, path: str | os.PathLike[str], application_id: str = "waldo-bench", recording_id: str = "sweep") -> None:
+    ``recording_id`` defaults to a fresh UUID, so that two runs (or a run and its resumption)
+    opened together stay two recordings.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        application_id: str = "waldo-bench",
+        recording_id: str | None = None,
+        recording_name: str | None = None,
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._rec = rr.RecordingStream(application_id, recording_id=recording_id)
+        self.recording_id = recording_id or f"sweep-{uuid.uuid4()}"
+        self._rec = rr.RecordingStream(application_id, recording_id=self.recording_id)
+        self._rec.set_log_time_enabled(False)  # one timeline, ``instance``: wall-clock log time means nothing here
         self._rec.save(str(self.path))
-        self._rec.send_blueprint(_blueprint())
-        self._rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        if recording_name:
+            self._rec.send_recording_name(recording_name)
+        self._rec.send_blueprint(bp.default_blueprint())
+        self._rec.log(bp.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._models: dict[str, _Model] = {}
+        self._model_entities: dict[str, str] = {}  # entity path -> model key, each logged static once
+        self._methods: list[str] = []
+        self._method_entities: dict[str, set[str]] = {}  # method -> per-step entities last logged
+        self._styled: set[str] = set()
+        self._first_step: int | None = None
+        self._order: list[int] = []
+        self._held: dict[int, list[InstanceLog]] = {}
+        self._n_scenes = 0
+
+    # -- ordering ---------------------------------------------------------------------------
+
+    def expect(self, steps: Iterable[int]) -> None:
+        """The steps ``submit`` will receive, in the order they are to be logged."""
+        self._order = [int(s) for s in steps]
+
+    def submit(self, step: int, items: Sequence[InstanceLog]) -> None:
+        """Hand over one scene's items (possibly none) in any order; logs in ``expect`` order."""
+        self._held[int(step)] = list(items)
+        while self._order and self._order[0] in self._held:
+            scene = self._held.pop(self._order.pop(0))
+            if scene:
+                self.log_scene(scene)
+
+    def _flush_held(self) -> None:
+        for step in sorted(self._held):
+            if self._held[step]:
+                self.log_scene(self._held[step])
+        self._held.clear()
+
+    # -- logging ------------------------------------------------------------------------------
 
     def log_instance(self, item: InstanceLog) -> None:
+        """One method of one scene (a scene of its own)."""
+        self.log_scene([item])
+
+    def log_scene(self, items: Sequence[InstanceLog]) -> None:
+        """All methods of one scene at one ``instance`` step; scene data from ``items[0]``."""
+        if not items:
+            return
         rec = self._rec
-        rec.set_time("instance", sequence=int(item.instance_index))
-        T = np.asarray(item.T_world_cam_mm, dtype=np.float64)
+        scene = items[0]
+        step = int(scene.instance_index)
+        if self._first_step is None:
+            self._first_step = step
+        rec.set_time("instance", sequence=step)
+        self._n_scenes += 1
+        self._log_camera(scene)
+        model_key = self._model_key(scene)
+        model = self._model(model_key, scene)
+        R_gt, t_gt = _pose_m(scene.T_world_cam_mm, scene.R_gt, scene.t_gt_mm)
+        active: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        gt_entity = f"{bp.GROUND_TRUTH}/{model_key}"
+        self._ensure_model_entity(gt_entity, model_key, model, bp.GT_RGBA, step, t_gt)
+        active[gt_entity] = (R_gt, t_gt)
+        if scene.visib_fract is not None:
+            self._scalar(f"{bp.METRICS}/visibility", float(scene.visib_fract), (90, 90, 90), "visibility", points=False)
+
+        for item in items:
+            method = item.method
+            if method not in self._methods:
+                self._methods.append(method)
+            root = bp.method_path(method)
+            colour = bp.method_rgb(method)
+            logged: set[str] = set()
+            if item.R_est is not None and item.t_est_mm is not None:
+                entity = f"{root}/estimate/{model_key}"
+                self._ensure_model_entity(entity, model_key, model, (*colour, 210), step, t_gt)
+                active[entity] = _pose_m(scene.T_world_cam_mm, item.R_est, item.t_est_mm)
+            if item.obs_points_cam_mm is not None and len(item.obs_points_cam_mm):
+                pts = _cam_points_to_world_m(scene.T_world_cam_mm, item.obs_points_cam_mm)
+                if item.obs_prob_bg is not None and len(item.obs_prob_bg) == len(pts):
+                    colors, _, _ = _colormap(np.asarray(item.obs_prob_bg, dtype=np.float64))
+                else:
+                    colors = np.tile(np.array([[120, 120, 120]], dtype=np.uint8), (len(pts), 1))
+                rec.log(f"{root}/observation", rr.Points3D(pts.astype(np.float32), colors=colors, radii=0.0015))
+                logged.add(f"{root}/observation")
+            if item.hypotheses:
+                hyps = [model.sample_m @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64).reshape(3) / 1000.0
+                        for R, t in item.hypotheses]
+                pts = _cam_points_to_world_m(scene.T_world_cam_mm, np.concatenate(hyps) * 1000.0)
+                rec.log(f"{root}/hypotheses", rr.Points3D(pts.astype(np.float32), colors=[(*colour, 110)], radii=0.001))
+                logged.add(f"{root}/hypotheses")
+            if item.gripper_path_world_m is not None and len(item.gripper_path_world_m) > 1:
+                path = np.asarray(item.gripper_path_world_m, dtype=np.float32)
+                rec.log(f"{root}/gripper_path", rr.LineStrips3D([path], colors=[bp.gripper_rgb(method)], radii=0.002))
+                logged.add(f"{root}/gripper_path")
+            for stale in self._method_entities.get(method, set()) - logged:
+                rec.log(stale, rr.Clear(recursive=False))
+            self._method_entities[method] = logged
+            correctness = item.metrics.get("correctness")
+            self._scalar(f"{bp.METRICS}/correctness/{bp.method_part(method)}",
+                         0.0 if correctness is None else float(correctness), colour, f"{method} correctness", points=False)
+            if item.pick is not None:
+                self._scalar(f"{bp.METRICS}/pick/{bp.method_part(method)}",
+                             1.0 if item.pick.get("success") else 0.0, bp.gripper_rgb(method), f"{method} pick", points=True)
+        present = {it.method for it in items}
+        for method in self._methods:  # a method without a record in this scene (a resumed run)
+            if method not in present:
+                for stale in self._method_entities.get(method, set()):
+                    rec.log(stale, rr.Clear(recursive=False))
+                self._method_entities[method] = set()
+        for entity in self._model_entities:
+            if entity in active:
+                R, t = active[entity]
+                rec.log(entity, rr.InstancePoses3D(translations=[t], mat3x3=[R]))
+            else:
+                rec.log(entity, rr.InstancePoses3D(translations=[t_gt], scales=[[0.0, 0.0, 0.0]]))
+        rec.log(bp.LABEL, rr.TextDocument(self._label(items), media_type="text/markdown"))
+
+    def _log_camera(self, scene: InstanceLog) -> None:
+        rec = self._rec
+        T = np.asarray(scene.T_world_cam_mm, dtype=np.float64)
+        rec.log(bp.CAMERA, rr.Transform3D(translation=(T[:3, 3] / 1000.0).tolist(), mat3x3=T[:3, :3]))
         rec.log(
-            "/world/camera",
-            rr.Transform3D(translation=(T[:3, 3] / 1000.0).tolist(), mat3x3=T[:3, :3]),
+            bp.IMAGE,
             rr.Pinhole(
-                image_from_camera=np.asarray(item.K, dtype=np.float64),
-                resolution=[int(item.rgb.shape[1]), int(item.rgb.shape[0])],
+                image_from_camera=np.asarray(scene.K, dtype=np.float64),
+                resolution=[int(scene.rgb.shape[1]), int(scene.rgb.shape[0])],
                 camera_xyz=rr.ViewCoordinates.RDF,
                 image_plane_distance=0.1,
             ),
         )
-        if item.instance_names:
-            rec.log(
-                "/world/camera/image/segmentation",
-                rr.AnnotationContext([(i + 1, name) for i, name in enumerate(item.instance_names)]),
-            )
+        if scene.instance_names:
+            rec.log(bp.SEGMENTATION, rr.AnnotationContext([(i + 1, name) for i, name in enumerate(scene.instance_names)]))
         # JPEG colour and uint16 millimetre depth keep a recording ~3x smaller than raw arrays
-        rec.log("/world/camera/image/rgb", rr.Image(item.rgb).compress(jpeg_quality=90))
-        depth_mm = np.clip(np.nan_to_num(item.depth_m, nan=0.0) * 1000.0, 0, 65535).astype(np.uint16)
-        rec.log("/world/camera/image/depth", rr.DepthImage(depth_mm, meter=1000.0))
+        rec.log(bp.RGB, rr.Image(scene.rgb).compress(jpeg_quality=85))
+        depth_m = np.nan_to_num(np.asarray(scene.depth_m, dtype=np.float64), nan=0.0, posinf=0.0)
+        depth_m[depth_m > _MAX_DEPTH_M] = 0.0  # 0 = no depth
+        depth_mm = np.clip(depth_m * 1000.0, 0, 65535).astype(np.uint16)
+        valid = depth_mm[depth_mm > 0]
+        depth_range = None if not len(valid) else (float(np.percentile(valid, 1)), float(np.percentile(valid, 99)) + 1.0)
+        rec.log(bp.DEPTH, rr.DepthImage(depth_mm, meter=1000.0, colormap="turbo", depth_range=depth_range))
         # Instance index i is class id i + 1 so that background (-1) becomes 0 = unlabelled.
-        rec.log("/world/camera/image/segmentation", rr.SegmentationImage((item.segmentation + 1).astype(np.uint16)))
-        if item.label:
-            rec.log("/world/camera/label", rr.TextDocument(item.label))
+        rec.log(bp.SEGMENTATION, rr.SegmentationImage((np.asarray(scene.segmentation) + 1).astype(np.uint16)))
 
-        vertices, faces = _decimate(np.asarray(item.model_vertices_mm), np.asarray(item.model_faces))
-        self._log_mesh("/world/camera/object_gt", vertices, faces, item.R_gt, item.t_gt_mm, _GT_RGBA)
-        if item.R_est is not None and item.t_est_mm is not None:
-            self._log_mesh("/world/camera/object_est", vertices, faces, item.R_est, item.t_est_mm, _EST_RGBA)
-        else:
-            rec.log("/world/camera/object_est", rr.Clear(recursive=False))
+    def _model_key(self, scene: InstanceLog) -> str:
+        if scene.model_name:
+            return rr.escape_entity_path_part(scene.model_name)
+        import hashlib
 
-        if item.obs_points_cam_mm is not None and len(item.obs_points_cam_mm):
-            pts = np.asarray(item.obs_points_cam_mm, dtype=np.float64) / 1000.0
-            if item.obs_prob_bg is not None:
-                p = np.clip(np.asarray(item.obs_prob_bg, dtype=np.float64), 0.0, 1.0)[:, None]
-                colors = (p * np.array([230, 40, 40]) + (1 - p) * np.array([40, 120, 230])).astype(np.uint8)
-            else:
-                colors = np.tile(np.array([[200, 200, 200]], dtype=np.uint8), (len(pts), 1))
-            rec.log("/world/camera/observation", rr.Points3D(pts, colors=colors, radii=0.0015))
-        rec.log("/world/camera/hypotheses", rr.Clear(recursive=True))
-        if item.hypotheses:
-            sample = vertices[:: max(1, len(vertices) // 300)]
-            for k, (R, t) in enumerate(item.hypotheses):
-                pts = (sample @ np.asarray(R).T + np.asarray(t)) / 1000.0
-                rec.log(f"/world/camera/hypotheses/{k}", rr.Points3D(pts, colors=[255, 200, 0, 90], radii=0.001))
-        if item.gripper_path_world_m is not None and len(item.gripper_path_world_m) > 1:
-            rec.log("/world/gripper/trajectory", rr.LineStrips3D([np.asarray(item.gripper_path_world_m)], colors=[250, 250, 250]))
+        h = hashlib.sha1(np.ascontiguousarray(scene.model_vertices_mm, dtype=np.float64).tobytes())
+        h.update(np.ascontiguousarray(scene.model_faces, dtype=np.int64).tobytes())
+        return f"model_{h.hexdigest()[:10]}"
 
-    def _log_mesh(self, path: str, vertices: np.ndarray, faces: np.ndarray, R: np.ndarray, t_mm: np.ndarray, rgba: tuple) -> None:
-        posed = (vertices @ np.asarray(R, dtype=np.float64).T + np.asarray(t_mm, dtype=np.float64)) / 1000.0
-        self._rec.log(path, rr.Mesh3D(vertex_positions=posed, triangle_indices=faces, albedo_factor=rgba))
+    def _model(self, key: str, scene: InstanceLog) -> _Model:
+        if key not in self._models:
+            v, f, n = prepare_mesh(scene.model_vertices_mm, scene.model_faces)
+            sample = v[:: max(1, len(v) // _HYPOTHESIS_POINTS)] / 1000.0
+            self._models[key] = _Model(vertices_m=v / 1000.0, faces=f, normals=n, sample_m=sample)
+        return self._models[key]
+
+    def _ensure_model_entity(self, entity: str, key: str, model: _Model, rgba: tuple, step: int, hide_at: np.ndarray) -> None:
+        if entity in self._model_entities:
+            return
+        self._model_entities[entity] = key
+        self._rec.log(
+            entity,
+            rr.Mesh3D(
+                vertex_positions=model.vertices_m.astype(np.float32),
+                triangle_indices=model.faces.astype(np.uint32),
+                vertex_normals=model.normals.astype(np.float32),
+                albedo_factor=rgba,
+            ),
+            static=True,
+        )
+        if self._first_step is not None and step > self._first_step:
+            # static data shows at every time: hide the model at the steps before it first appears
+            self._rec.set_time("instance", sequence=self._first_step)
+            self._rec.log(entity, rr.InstancePoses3D(translations=[hide_at], scales=[[0.0, 0.0, 0.0]]))
+            self._rec.set_time("instance", sequence=step)
+
+    def _scalar(self, entity: str, value: float, rgb: tuple, name: str, points: bool) -> None:
+        if entity not in self._styled:
+            self._styled.add(entity)
+            style = rr.SeriesPoints(colors=[rgb], names=[name], marker_sizes=[4.0]) if points else rr.SeriesLines(colors=[rgb], names=[name])
+            self._rec.log(entity, style, static=True)
+        self._rec.log(entity, rr.Scalars(value))
+
+    def _label(self, items: Sequence[InstanceLog]) -> str:
+        scene = items[0]
+        title = " · ".join(x for x in (scene.instance_id, scene.model_name) if x) or f"instance {scene.instance_index}"
+        lines = [f"### {title}", "", f"visibility **{_fmt(scene.visib_fract)}** · instance step {scene.instance_index}", "",
+                 "| method | status | correctness | MSSD mm | MSPD px | VSD | pick |", "|---|---|---|---|---|---|---|"]
+        notes = []
+        for it in items:
+            m = it.metrics
+            pick = "–" if it.pick is None else ("ok" if it.pick.get("success") else f"failed ({it.pick.get('reason') or '?'})")
+            lines.append(f"| {it.method} | {it.status or '–'} | {_fmt(m.get('correctness'))} | {_fmt(m.get('mssd_mm'), '.1f')} "
+                         f"| {_fmt(m.get('mspd_px'), '.1f')} | {_fmt(m.get('vsd'))} | {pick} |")
+            if it.reason:
+                notes.append(f"- {it.method}: {it.reason}")
+            if it.obs_prob_bg is not None and len(it.obs_prob_bg):
+                p = np.asarray(it.obs_prob_bg, dtype=np.float64)
+                notes.append(f"- {it.method} observation: background probability {p.min():.2f} (purple) … {p.max():.2f} (yellow)")
+            if it.label:
+                notes.append(f"- {it.label}")
+        legend = ", ".join(f"{it.method} rgb{bp.method_rgb(it.method)}" for it in items)
+        lines += ["", *notes, "", f"Ground truth green; estimates and hypotheses in the method's colour ({legend}); "
+                  "gripper paths a darker shade."]
+        return "\n".join(lines)
 
     def log_decile_scalars(self, method: str, values_per_decile: Iterable[float | None], metric: str = "ar") -> None:
-        """One scalar per non-empty decile on the ``decile`` timeline (0 = visibility 0-10 %)."""
-        for decile, value in enumerate(values_per_decile):
-            if value is None:
-                continue
-            self._rec.set_time("decile", sequence=decile)
-            self._rec.log(f"/deciles/{method}/{metric}", rr.Scalars(float(value)))
+        """A static bar chart of one metric over the visibility deciles (x: % visible), so the
+        plot does not depend on the selected time; methods side by side."""
+        values = list(values_per_decile)
+        if method not in self._methods:
+            self._methods.append(method)
+        n = max(1, len(self._methods))
+        width = 8.0 / n
+        offset = (self._methods.index(method) - (n - 1) / 2) * width
+        xs = [10.0 * d + 5.0 + offset for d, v in enumerate(values) if v is not None]
+        ys = [float(v) for v in values if v is not None]
+        if not ys:
+            return
+        self._rec.log(
+            f"{bp.DECILES}/{metric}/{bp.method_part(method)}",
+            rr.BarChart(np.asarray(ys), abscissa=np.asarray(xs), widths=np.full(len(xs), width), color=bp.method_rgb(method)),
+            static=True,
+        )
+
+    @property
+    def n_scenes(self) -> int:
+        return self._n_scenes
 
     def close(self) -> None:
+        self._flush_held()
         self._rec.flush()
         self._rec.disconnect()
 
@@ -170,8 +418,105 @@ class SweepRecorder:
         self.close()
 
 
-def recorded_entity_paths(path: str | os.PathLike[str]) -> set[str]:
-    """Entity paths present in an ``.rrd`` file, read with rerun's own reader."""
+def optimize_recording(src: str | os.PathLike[str], dst: str | os.PathLike[str], timeout_s: float = 600.0) -> bool:
+    """Compact ``src`` into ``dst`` with ``rerun rrd optimize`` (the viewer loads few large chunks
+    much faster than many small ones). Returns False, leaving ``dst`` absent, if that fails."""
+    cmd = [sys.executable, "-m", "rerun_cli", "rrd", "optimize", str(src), "-o", str(dst)]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        logger.warning("rerun rrd optimize failed (%s); keeping the unoptimised recording", exc)
+        Path(dst).unlink(missing_ok=True)
+        return False
+    if proc.returncode != 0 or not Path(dst).exists():
+        logger.warning("rerun rrd optimize exited %s: %s", proc.returncode, proc.stderr.strip()[-500:])
+        Path(dst).unlink(missing_ok=True)
+        return False
+    return True
+
+
+# -- reading back -------------------------------------------------------------------------------
+
+
+@dataclass
+class RecordingContents:
+    """What a ``.rrd`` file holds, as far as the tests need it.
+
+    ``archetypes``: entity path -> archetype names logged there (``Mesh3D``, ``Pinhole``, ...);
+    ``components``: entity path -> component names (``Mesh3D:vertex_normals``, ...);
+    ``static``: entity paths with static data; ``times``: entity path -> timeline -> the time
+    of every temporal row (sequence timelines);
+    ``views``: (view class, origin, contents queries) of the blueprint; ``recording_ids``.
+    """
+
+    archetypes: dict[str, set[str]]
+    components: dict[str, set[str]]
+    static: set[str]
+    times: dict[str, dict[str, list[int]]]
+    views: list[tuple[str, str, list[str]]]
+    recording_ids: list[str]
+    n_chunks: int
+
+
+def read_recording(path: str | os.PathLike[str]) -> RecordingContents:
+    """Read an ``.rrd`` back with rerun's own reader (the one adapter over rerun's read API)."""
     from rerun.chunk import RrdReader
 
-    return {str(chunk.entity_path) for chunk in RrdReader(str(path)).stream().to_chunks()}
+    reader = RrdReader(str(path))
+    archetypes: dict[str, set[str]] = {}
+    components: dict[str, set[str]] = {}
+    times: dict[str, dict[str, list[int]]] = {}
+    static: set[str] = set()
+    n_chunks = 0
+    for chunk in reader.stream().to_chunks():
+        n_chunks += 1
+        entity = str(chunk.entity_path)
+        if chunk.is_static:
+            static.add(entity)
+        entity_times = times.setdefault(entity, {})
+        rb = chunk.to_record_batch()
+        for i, f in enumerate(rb.schema):
+            md = f.metadata or {}
+            if md.get(b"rerun:kind") == b"index":
+                values = rb.column(i).cast("int64").to_pylist()
+                entity_times.setdefault(md.get(b"rerun:index_name", f.name.encode()).decode(), []).extend(values)
+            if md.get(b"rerun:kind") != b"data":
+                continue
+            archetype = md.get(b"rerun:archetype", b"").decode().rsplit(".", 1)[-1]
+            if archetype:
+                archetypes.setdefault(entity, set()).add(archetype)
+            components.setdefault(entity, set()).add(md.get(b"rerun:component", f.name.encode()).decode())
+    views: dict[str, dict[str, Any]] = {}
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store).to_chunks():
+            entity = str(chunk.entity_path)
+            if not entity.startswith("/view/"):
+                continue
+            view_id = entity.split("/")[2]
+            rb = chunk.to_record_batch()
+            for i, f in enumerate(rb.schema):
+                if (f.metadata or {}).get(b"rerun:kind") != b"data":
+                    continue
+                values = [v for v in rb.column(i).to_pylist() if v is not None]
+                if not values:
+                    continue
+                if f.name.endswith("class_identifier"):
+                    views.setdefault(view_id, {})["class"] = values[-1][0]
+                elif f.name.endswith("space_origin"):
+                    views.setdefault(view_id, {})["origin"] = values[-1][0]
+                elif f.name.endswith("ViewContents:query"):
+                    views.setdefault(view_id, {})["contents"] = list(values[-1])
+    return RecordingContents(
+        archetypes=archetypes,
+        components=components,
+        static=static,
+        times=times,
+        views=[(v.get("class", ""), v.get("origin", "/"), v.get("contents", ["$origin/**"])) for v in views.values()],
+        recording_ids=[s.recording_id for s in reader.recordings()],
+        n_chunks=n_chunks,
+    )
+
+
+def recorded_entity_paths(path: str | os.PathLike[str]) -> set[str]:
+    """Entity paths present in an ``.rrd`` file, read with rerun's own reader."""
+    return set(read_recording(path).times)

@@ -411,13 +411,11 @@ class _InstanceRunner:
         from tasks.rerun_log import InstanceLog
 
         names = [self.library.get(int(inst.obj_id)).name for inst in frame.instances]
-        label = (
-            f"{task.instance_id} {rec['method']}: {rec.get('obj_name')} visib {rec.get('visib_fract', 0):.2f}, "
-            f"correctness {rec.get('correctness', 0):.2f}"
-            + (f", pick {'ok' if rec['pick']['success'] else 'failed'}" if rec.get("pick") else "")
-        )
+        vsd = rec.get("vsd_errors")
+        metrics = {"correctness": rec.get("correctness"), "mssd_mm": rec.get("mssd_mm"), "mspd_px": rec.get("mspd_px"),
+                   "vsd": None if not vsd else float(np.mean(vsd))}
         return InstanceLog(
-            instance_index=0,
+            instance_index=0,  # the scene's place in the plan, set by run_sweep
             method=str(rec["method"]),
             rgb=frame.rgb,
             depth_m=frame.depth_m,
@@ -435,7 +433,13 @@ class _InstanceRunner:
             obs_prob_bg=extra.get("obs_prob_bg"),
             hypotheses=list(extra.get("hypotheses", ())),
             gripper_path_world_m=path,
-            label=label,
+            instance_id=task.instance_id,
+            model_name=str(rec.get("obj_name") or task.target),
+            visib_fract=rec.get("visib_fract"),
+            status=str(rec.get("status", "")),
+            reason=str(rec.get("reason", "")),
+            metrics=metrics,
+            pick=rec.get("pick"),
         )
 
 
@@ -614,24 +618,27 @@ def run_sweep(config: SweepConfig, out_dir: str | os.PathLike[str], progress: bo
     if config.rerun:
         from tasks.rerun_log import SweepRecorder
 
-        recorder = SweepRecorder(out / "sweep.rrd.partial")
-    n_logged = 0
+        # a fresh recording id per run: a resumed run's file opens beside the earlier one
+        recorder = SweepRecorder(out / "sweep.rrd.partial", recording_name=f"{out.name} {time.strftime('%Y-%m-%d %H:%M:%S')}")
+    # the instance time is the scene's place in the plan, so that a resumed run's scenes do not
+    # start again at 0; scenes are logged in plan order although workers finish out of order
+    plan_step = {t.instance_id: i for i, t in enumerate(tasks)}
+    if recorder is not None:
+        recorder.expect(plan_step[t.instance_id] for t, _ in todo)
 
-    def handle(records: list[dict[str, Any]], logs: list[Any]) -> None:
-        nonlocal n_logged
+    def handle(task: InstanceTask, records: list[dict[str, Any]], logs: list[Any]) -> None:
         for rec in records:
             store.add(rec)
         if recorder is not None:
-            for item in logs:
-                recorder.log_instance(dataclasses.replace(item, instance_index=n_logged))
-                n_logged += 1
+            step = plan_step[task.instance_id]
+            recorder.submit(step, [dataclasses.replace(item, instance_index=step) for item in logs])
 
     bar = tqdm(total=len(todo), desc="sweep", unit="instance", disable=not progress)
     try:
         if config.workers <= 1 or len(todo) <= 1:
             _worker_init(config, pool)
             for task, methods in todo:
-                handle(*_worker_run(task, methods))
+                handle(task, *_worker_run(task, methods))
                 bar.update(1)
         else:
             ctx = get_context("spawn")  # torch and the GL contexts do not survive fork
@@ -645,8 +652,7 @@ def run_sweep(config: SweepConfig, out_dir: str | os.PathLike[str], progress: bo
                         pending[executor.submit(_worker_run, task, methods)] = task
                     done, _ = wait(pending, return_when=FIRST_COMPLETED)
                     for fut in done:
-                        pending.pop(fut)
-                        handle(*fut.result())
+                        handle(pending.pop(fut), *fut.result())
                         bar.update(1)
     finally:
         bar.close()
@@ -662,7 +668,7 @@ def run_sweep(config: SweepConfig, out_dir: str | os.PathLike[str], progress: bo
 
 
 def recorder_close(recorder: Any, out: Path, store: RecordStore, config: SweepConfig) -> None:
-    """Add the per-decile scalars, close the recording and move it into place."""
+    """Add the per-decile bar charts, close the recording and compact it into place."""
     try:
         summary = summarize_records(store, list(config.methods) + ([ORACLE] if config.pick else []))
         for method, m in summary["methods"].items():
@@ -672,9 +678,16 @@ def recorder_close(recorder: Any, out: Path, store: RecordStore, config: SweepCo
     except TasksError:
         pass  # nothing scored yet: the recording keeps what was logged
     recorder.close()
+    from tasks.rerun_log import optimize_recording
+
     partial = out / "sweep.rrd.partial"
     final = out / "sweep.rrd"
     if final.exists():  # a resumed run: keep earlier instances' recording beside the new one
         stamp = time.strftime("%Y%m%d-%H%M%S")
         os.replace(final, out / f"sweep.{stamp}.rrd")
-    os.replace(partial, final)
+    # the logged file has a few small chunks per entity and step; the viewer loads the compacted one faster
+    if optimize_recording(partial, out / "sweep.rrd.optimized"):
+        os.replace(out / "sweep.rrd.optimized", final)
+        partial.unlink()
+    else:
+        os.replace(partial, final)

@@ -6,6 +6,7 @@ import pytest
 
 from tasks.cli import main
 from tasks.errors import TasksError
+from tasks.rerun_blueprint import method_path
 from tasks.rerun_log import recorded_entity_paths
 from tasks.sweep import SweepConfig, plan_instances, run_sweep
 
@@ -42,7 +43,7 @@ def test_user_estimator_sweep_writes_everything_and_resumes(tmp_path):
     assert method["n_instances"] == 1 and 0.0 <= method["uar"] <= 1.0
     for name in ("records.jsonl", "summary.json", "results.md", "recall_per_decile.png", "ar_vs_uar.png", "sweep.rrd"):
         assert (out / name).is_file(), name
-    assert "/world/camera/object_est" in recorded_entity_paths(out / "sweep.rrd")
+    assert any(p.startswith(f"{method_path(USER_ESTIMATOR)}/estimate/") for p in recorded_entity_paths(out / "sweep.rrd"))
     first = (out / "records.jsonl").read_text()
 
     # resume with one more decile: the first record stays byte-identical, one record is added
