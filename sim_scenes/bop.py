@@ -865,9 +865,13 @@ class BopDataset:
         About 1 (0.6-1.6 for large objects close by) when depth and ground-truth poses agree;
         10 or 0.1 when ``depth_scale`` is off by 10x. None when no instance has 10 valid pixels.
         """
-        depth_mm = self.depth_m(scene_id, im_id).astype(np.float64) * 1000.0
+        try:
+            depth_mm = self.depth_m(scene_id, im_id).astype(np.float64) * 1000.0
+            instances = self.gt(scene_id, im_id, masks=True)
+        except BopFormatError:  # no depth or no masks: nothing to compare (the readers report it)
+            return None
         ratios = []
-        for inst in self.gt(scene_id, im_id, masks=True):
+        for inst in instances:
             values = depth_mm[inst.mask_visib] if inst.mask_visib.shape == depth_mm.shape else np.zeros(0)
             values = values[np.isfinite(values) & (values > 0)]
             t_z = float(inst.t_cam_obj_mm[2])
