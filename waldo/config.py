@@ -87,6 +87,10 @@ class MatcherConfig:
     sa_samples: tuple[int, ...] = (8, 16)
     temperature: float = 0.1
     token_layout: TokenLayout = "separate"
+    # Training-free FPFH descriptors (waldo.descriptors) fed into the point embedding beside the
+    # learnt image features, at these radii (normalised units); () switches them off. They stand
+    # in for the pretrained foundation features the paper uses and this project cannot download.
+    descriptor_radii: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -145,18 +149,29 @@ class WaldoConfig:
         return config_from_dict(d)
 
 
+# The fourth session's recipe for both presets (issue 12, waldo/train/README.md "The descriptor
+# recipe"): FPFH descriptors at 0.2 and 0.4 radii beside the image features, and a 112 px image path
+# (7 x 7 patch tokens; a quarter of the backbone cost, which dominated a CPU training step).
+_DESCRIPTOR_RADII = (0.2, 0.4)
+_CPU_BACKBONE = BackboneConfig(image_size=112)
+
+
 def _waldo() -> WaldoConfig:
     # K = 16, N = 1 and the Eq. 3 fit ranking were chosen on a seen-object validation set with
     # the shipped 2,500-step weights (waldo/weights/waldo.json, meta.selection), never on the
     # evaluation set: with confidence ranking K = 8 / N = 2 scored UAR 0.50 there, fit 0.65, and
     # K = 16 / N = 1 / fit 0.68 (a second dense pass did not pay at this training stage).
-    return WaldoConfig(name="waldo", pipeline=PipelineConfig(hypotheses=16, refine_steps=1, pose_ranking="fit"))
+    return WaldoConfig(
+        name="waldo", backbone=_CPU_BACKBONE, matcher=MatcherConfig(descriptor_radii=_DESCRIPTOR_RADII),
+        pipeline=PipelineConfig(hypotheses=16, refine_steps=1, pose_ranking="fit"),
+    )
 
 
 def _sam6d() -> WaldoConfig:
     return WaldoConfig(
         name="sam6d",
-        matcher=MatcherConfig(token_layout="shared"),
+        backbone=_CPU_BACKBONE,
+        matcher=MatcherConfig(token_layout="shared", descriptor_radii=_DESCRIPTOR_RADII),
         pipeline=PipelineConfig(sampling="uniform", hypotheses=1, refine_steps=1),
     )
 

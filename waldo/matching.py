@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from waldo.config import WaldoConfig
+from waldo.descriptors import fpfh_descriptors, model_descriptors
 from waldo.errors import ObservationError
 from waldo.geometry import ball_query
 from waldo.hypotheses import token_probabilities
@@ -61,7 +62,8 @@ __all__ = [
 @dataclass(frozen=True)
 class ObservedCloud:
     """Observed points, normalised. points/normals (No, 3) float32 (camera axes, centred),
-    rgb (No, 3) float32 in [0, 1], uv (No, 2) float32 crop pixels, crop (S, S, 3) uint8."""
+    rgb (No, 3) float32 in [0, 1], uv (No, 2) float32 crop pixels, crop (S, S, 3) uint8,
+    descriptors (No, D) float32 training-free FPFH (D = 0 when the config has none)."""
 
     points: np.ndarray
     normals: np.ndarray
@@ -70,12 +72,14 @@ class ObservedCloud:
     crop: np.ndarray
     centroid_mm: np.ndarray
     radius_mm: float
+    descriptors: np.ndarray
 
 
 @dataclass(frozen=True)
 class ModelCloud:
     """Model points, normalised (model frame / radius). points/normals (Nm, 3) float32, rgb
-    (Nm, 3) float32, view (Nm,) int64 into ``crops`` (V, S, S, 3) uint8, uv (Nm, 2) crop pixels."""
+    (Nm, 3) float32, view (Nm,) int64 into ``crops`` (V, S, S, 3) uint8, uv (Nm, 2) crop pixels,
+    descriptors (Nm, D) float32 (computed once per object on all its points, then indexed)."""
 
     points: np.ndarray
     normals: np.ndarray
@@ -84,16 +88,28 @@ class ModelCloud:
     uv: np.ndarray
     crops: np.ndarray
     radius_mm: float
+    descriptors: np.ndarray
 
 
-def observed_cloud(processed: ProcessedObservation, n_points: int, rng: np.random.Generator) -> ObservedCloud:
+def observed_cloud(
+    processed: ProcessedObservation, n_points: int, rng: np.random.Generator, descriptor_radii: tuple[float, ...] = ()
+) -> ObservedCloud:
     """Resample the processed observation to exactly ``n_points`` (random subset, or all points
-    padded by repeats when fewer: tiny masks are kept, not dropped)."""
+    padded by repeats when fewer: tiny masks are kept, not dropped). Descriptors are computed on
+    the distinct resampled points (repeats would bias the FPFH histograms), then spread."""
     N = len(processed.points_mm)
     idx = rng.choice(N, size=n_points, replace=False) if N > n_points else pad_indices(np.arange(N), n_points, rng)
+    points = processed.points_norm[idx]
+    normals = processed.normals[idx].astype(np.float32)
+    if descriptor_radii:
+        uniq, inverse = np.unique(idx, return_inverse=True)
+        desc = fpfh_descriptors(processed.points_norm[uniq], processed.normals[uniq], descriptor_radii)[inverse.ravel()]
+    else:
+        desc = np.zeros((n_points, 0), dtype=np.float32)
     return ObservedCloud(
-        points=processed.points_norm[idx],
-        normals=processed.normals[idx].astype(np.float32),
+        points=points,
+        normals=normals,
+        descriptors=desc,
         rgb=(processed.rgb[idx].astype(np.float32) / 255.0),
         uv=processed.uv_crop[idx],
         crop=processed.crop,
@@ -103,7 +119,12 @@ def observed_cloud(processed: ProcessedObservation, n_points: int, rng: np.rando
 
 
 def model_cloud(
-    model: ObjectModel, n_points: int, image_size: int, rng: np.random.Generator, views: np.ndarray | None = None
+    model: ObjectModel,
+    n_points: int,
+    image_size: int,
+    rng: np.random.Generator,
+    views: np.ndarray | None = None,
+    descriptor_radii: tuple[float, ...] = (),
 ) -> ModelCloud:
     """Model points (optionally only those seen from ``views``) resampled to ``n_points``, with the
     masked template crops their features are read from."""
@@ -139,6 +160,9 @@ def model_cloud(
         uv=uv,
         crops=np.stack(crops),
         radius_mm=r,
+        descriptors=(
+            model_descriptors(model, descriptor_radii)[idx] if descriptor_radii else np.zeros((n_points, 0), dtype=np.float32)
+        ),
     )
 
 
@@ -155,7 +179,10 @@ def embed_observation(net: WaldoNet, obs: ObservedCloud, device: torch.device | 
     """(1, No, width) embeddings of the observed points: one backbone pass on the crop."""
     fmap = net.encode_images(images_to_tensor(obs.crop[None], device))
     N = len(obs.points)
-    return net.point_features(fmap, torch.zeros(1, N, dtype=torch.long, device=device), _t(obs.uv, device)[None], _t(obs.rgb, device)[None])
+    return net.point_features(
+        fmap, torch.zeros(1, N, dtype=torch.long, device=device), _t(obs.uv, device)[None], _t(obs.rgb, device)[None],
+        _t(obs.descriptors, device)[None],
+    )
 
 
 def embed_model(net: WaldoNet, model: ModelCloud, device: torch.device | str = "cpu", chunk: int = 8) -> torch.Tensor:
@@ -163,7 +190,10 @@ def embed_model(net: WaldoNet, model: ModelCloud, device: torch.device | str = "
     of ``chunk`` so memory stays bounded."""
     maps = [net.encode_images(images_to_tensor(model.crops[i : i + chunk], device)) for i in range(0, len(model.crops), chunk)]
     fmap = torch.cat(maps, dim=0)
-    return net.point_features(fmap, _t(model.view, device)[None], _t(model.uv, device)[None], _t(model.rgb, device)[None])
+    return net.point_features(
+        fmap, _t(model.view, device)[None], _t(model.uv, device)[None], _t(model.rgb, device)[None],
+        _t(model.descriptors, device)[None],
+    )
 
 
 def visibility_from_coarse(
@@ -299,8 +329,9 @@ def build_training_sample(
     )
     if isinstance(processed, str):
         return None
-    obs = observed_cloud(processed, config.pipeline.observed_points, rng)
-    mdl = model_cloud(model, config.pipeline.model_points, config.backbone.image_size, rng, views)
+    radii = config.matcher.descriptor_radii
+    obs = observed_cloud(processed, config.pipeline.observed_points, rng, radii)
+    mdl = model_cloud(model, config.pipeline.model_points, config.backbone.image_size, rng, views, radii)
     t_norm = (np.asarray(t_gt_mm, dtype=np.float64) - obs.centroid_mm) / obs.radius_mm
     return TrainingSample(obs=obs, model=mdl, R_gt=np.asarray(R_gt, dtype=np.float64), t_gt=t_norm, obj_id=model.obj_id)
 
@@ -345,10 +376,12 @@ def forward_train(
     emb_o = net.point_features(
         obs_maps, torch.arange(B, device=device)[:, None].expand(B, No),
         _t(np.stack([s.obs.uv for s in samples]), device), _t(np.stack([s.obs.rgb for s in samples]), device),
+        _t(np.stack([s.obs.descriptors for s in samples]), device),
     )
     emb_m = net.point_features(
         model_maps, _t(np.stack([s.model.view + off for s, off in zip(samples, offsets, strict=True)]), device),
         _t(np.stack([s.model.uv for s in samples]), device), _t(np.stack([s.model.rgb for s in samples]), device),
+        _t(np.stack([s.model.descriptors for s in samples]), device),
     )
     ci_o = np.stack([farthest_point_sampling(s.obs.points, m.coarse_points, rng) for s in samples])
     ci_m = np.stack([farthest_point_sampling(s.model.points, m.coarse_points, rng) for s in samples])

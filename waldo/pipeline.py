@@ -146,7 +146,10 @@ class WaldoEstimator:
             return cached
         t0 = time.perf_counter()
         rng = np.random.default_rng([self.seed, 7, model.obj_id])
-        cloud = model_cloud(model, self.config.pipeline.model_points, self.config.backbone.image_size, rng)
+        cloud = model_cloud(
+            model, self.config.pipeline.model_points, self.config.backbone.image_size, rng,
+            descriptor_radii=self.config.matcher.descriptor_radii,
+        )
         with torch.inference_mode():
             emb = embed_model(self.net, cloud, self.device)
             coarse_idx = farthest_point_sampling(cloud.points, self.config.matcher.coarse_points, rng)
@@ -196,7 +199,7 @@ class WaldoEstimator:
         if isinstance(processed, str):
             timings["total"] = time.perf_counter() - t_start
             return NoEstimate(obj_id=observation.obj_id, reason=processed, timings_s=timings)
-        obs = observed_cloud(processed, p.observed_points, rng)
+        obs = observed_cloud(processed, p.observed_points, rng, cfg.matcher.descriptor_radii)
         obs_ci = farthest_point_sampling(obs.points, cfg.matcher.coarse_points, rng)
         timings["preparation"] = time.perf_counter() - t0
 

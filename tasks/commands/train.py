@@ -90,6 +90,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--ship-name", metavar="NAME", help="ship as waldo/weights/NAME.pt instead of <preset>.pt (e.g. an ablation network)"
     )
+    parser.add_argument(
+        "--validate-every", type=int, default=250, metavar="K",
+        help="steps between learning diagnostics on the fixed seen/unseen validation sets (default 250; 0 = only at the end)",
+    )
+    parser.add_argument(
+        "--validation-size", type=int, default=100, metavar="N",
+        help="samples per validation set (default 100: standard error <= 0.02 on the accuracies; 0 = no validation)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(handler=_run)
 
@@ -119,6 +127,7 @@ class SimTrainingWorld:
         height: int = 480,
         objects: tuple[str, ...] | None = None,
         model_cache: int = 128,
+        split: str = "train",
     ) -> None:
         from sim_scenes.mesh_render import MeshRenderer
         from sim_scenes.objects import ObjectLibrary
@@ -128,6 +137,12 @@ class SimTrainingWorld:
         self.seed = int(seed)
         self.cache_dir = Path(cache_dir)
         default = ObjectLibrary.default()
+        if split not in ("train", "test"):
+            raise ValueError(f"split={split!r}; expected 'train' or 'test'")
+        self.split = split
+        if split == "test":  # the unseen-object validation world: never trained on, only evaluated
+            objects = None
+            n_procedural = 0
         if objects:
             train_assets = [default.get(name) for name in objects]
             refused = [a.name for a in train_assets if a.split != "train"]
@@ -139,19 +154,19 @@ class SimTrainingWorld:
                     f"pick from {default.names(split='train')}"
                 )
         else:
-            train_assets = [default.get(i) for i in default.ids(split="train")]
+            train_assets = [default.get(i) for i in default.ids(split=split)]
         self.library = ObjectLibrary(train_assets, cache_dir=default.cache_dir)
         # Procedural shapes depend only on their own seed, so every process builds the same set.
         pairs = register_procedural(self.library, n_procedural, seed=1234, out_dir=self.cache_dir / "procedural")
         self._procedural_symmetries = {a.obj_id: (s.symmetries_discrete, s.symmetries_continuous) for a, s in pairs}
         self.object_ids = self.library.ids()
-        leaked = [a.name for a in self.library if a.split != "train"]
+        leaked = [a.name for a in self.library if a.split != split]
         if leaked:  # defensive: the evaluation set must never be trained on
             from sim_scenes.errors import SimScenesError
 
             raise SimScenesError(f"test-split objects {leaked} ended up in the training world")
         self._generator = SceneGenerator(self.library)
-        self._base = SceneConfig(width=width, height=height, target_split="train")
+        self._base = SceneConfig(width=width, height=height, target_split=split)
         self._renderer = MeshRenderer(max_cached_meshes=4)
         self._models: OrderedDict[int, Any] = OrderedDict()
         self._model_cache = model_cache
@@ -223,10 +238,31 @@ class SimTrainingWorld:
 
 
 def make_sim_world(
-    seed: int, cache_dir: str, n_procedural: int, width: int, height: int, objects: tuple[str, ...] | None = None
+    seed: int, cache_dir: str, n_procedural: int, width: int, height: int, objects: tuple[str, ...] | None = None,
+    split: str = "train",
 ) -> SimTrainingWorld:
     """Module-level factory so worker processes can build their own world (renderers do not pickle)."""
-    return SimTrainingWorld(seed, cache_dir, n_procedural, width, height, objects)
+    return SimTrainingWorld(seed, cache_dir, n_procedural, width, height, objects, split=split)
+
+
+#: World seeds of the two fixed validation sets (never a training seed's scenes).
+VALIDATION_SEEDS: dict[str, int] = {"seen": 900_001, "unseen": 900_002}
+
+
+def build_validation_sets(
+    size: int, cache_dir: str, n_procedural: int, width: int, height: int, objects: tuple[str, ...] | None,
+    data_cfg: Any, waldo_cfg: Any,
+) -> list[Any]:
+    """The two fixed validation sets of issue 12: ``seen`` (the training objects, in scenes no
+    training step draws) and ``unseen`` (the test split). Pure functions of their seeds, so every
+    run and every resume evaluates the same samples."""
+    from waldo.train.validation import build_validation_set
+
+    sets = []
+    for name, split in (("seen", "train"), ("unseen", "test")):
+        world = make_sim_world(VALIDATION_SEEDS[name], cache_dir, n_procedural, width, height, objects, split=split)
+        sets.append(build_validation_set(world, name, size, VALIDATION_SEEDS[name], waldo_cfg, data_cfg))
+    return sets
 
 
 def _default_cache_dir() -> Path:
@@ -265,6 +301,7 @@ def _run(args: argparse.Namespace) -> int:
         device=args.device,
         lr=args.lr,
         checkpoint_every=args.checkpoint_every,
+        validate_every=args.validate_every,
         workers=args.workers,
         torch_threads=args.threads,
         data=DataConfig(batch_size=args.batch, n_template_pairs=args.template_pairs, frames_reuse=args.frames_reuse),
@@ -286,6 +323,10 @@ def _run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         extra_record={"data_recipe": recipe, "augment_preset": args.augment or args.preset, "command": "waldo-bench train"},
         init_from=args.init_from,
+        validation=(
+            functools.partial(build_validation_sets, args.validation_size, *world_args[1:], cfg.data)
+            if args.validation_size > 0 else None
+        ),
     )
     log.info(
         "%s: %d steps in %.0f s; final loss %.3f (coarse %.3f, dense %.3f); record %s",

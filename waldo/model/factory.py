@@ -19,6 +19,7 @@ from __future__ import annotations
 import torch
 
 from waldo.config import WaldoConfig
+from waldo.descriptors import descriptor_dim
 from waldo.model.backbone import ViTBackbone
 from waldo.model.network import WaldoNet
 
@@ -54,6 +55,7 @@ def build_network(config: WaldoConfig, seed: int = 0) -> WaldoNet:
             angle_k=m.angle_k,
             sa_radii=tuple(m.sa_radii),
             image_size=config.backbone.image_size,
+            descriptor_dim=descriptor_dim(tuple(m.descriptor_radii)),
         )
     return net
 

@@ -39,12 +39,19 @@ class WaldoNet(nn.Module):
         angle_k: int,
         sa_radii: tuple[float, ...],
         image_size: int,
+        descriptor_dim: int = 0,
     ) -> None:
         super().__init__()
         self.image_size = image_size
         self.backbone = backbone
+        self.descriptor_dim = descriptor_dim
         # per-point input: backbone feature + the point's own colour (cheap, helps from scratch)
         self.point_embed = nn.Sequential(nn.Linear(feature_dim + 3, width), nn.GELU(), nn.Linear(width, width))
+        # training-free geometric descriptors (FPFH), embedded on their own and added: a signal the
+        # matcher can use from step 0 while the from-scratch image features are still noise
+        self.descriptor_embed = (
+            nn.Sequential(nn.Linear(descriptor_dim, width), nn.GELU(), nn.Linear(width, width)) if descriptor_dim > 0 else None
+        )
         self.coarse_in = nn.Linear(width, width)
         self.dense_in = nn.Linear(width, dense_width)
         self.coarse_geo = GeometricStructureEmbedding(embed_dim, sigma_d, sigma_a_deg, angle_k)
@@ -58,12 +65,23 @@ class WaldoNet(nn.Module):
         return self.backbone(images)
 
     def point_features(
-        self, feature_maps: torch.Tensor, image_index: torch.Tensor, uv_px: torch.Tensor, rgb: torch.Tensor
+        self,
+        feature_maps: torch.Tensor,
+        image_index: torch.Tensor,
+        uv_px: torch.Tensor,
+        rgb: torch.Tensor,
+        descriptors: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Per-point embeddings (B, N, width) from feature maps (M, C, h, w), image_index (B, N),
-        uv_px (B, N, 2) crop pixels and rgb (B, N, 3) in [0, 1]."""
+        uv_px (B, N, 2) crop pixels, rgb (B, N, 3) in [0, 1] and descriptors (B, N, D)."""
         feats = sample_feature_map(feature_maps, image_index, uv_px, self.image_size)
-        return self.point_embed(torch.cat([feats, rgb], dim=-1))
+        emb = self.point_embed(torch.cat([feats, rgb], dim=-1))
+        if self.descriptor_embed is not None:
+            if descriptors is None or descriptors.shape[-1] != self.descriptor_dim:
+                got = None if descriptors is None else tuple(descriptors.shape)
+                raise ValueError(f"this network embeds {self.descriptor_dim}-d point descriptors; got {got}")
+            emb = emb + self.descriptor_embed(descriptors.to(emb.dtype))
+        return emb
 
     def coarse_logits(
         self,

@@ -27,7 +27,7 @@ import math
 import os
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,6 +49,7 @@ from waldo.matching import forward_train
 from waldo.model.factory import build_network, count_parameters
 from waldo.train.data import BatchStream, DataConfig, TrainBatch, TrainingWorld
 from waldo.train.loss import BlockLogits, LossBreakdown, LossConfig, multi_block_loss
+from waldo.train.validation import ValidationSet, evaluate
 
 __all__ = ["TrainConfig", "TrainResult", "CURVE_COLUMNS", "train", "train_step", "plot_curves", "read_curves"]
 
@@ -58,7 +59,9 @@ CHECKPOINT_FORMAT = "waldo-train-state-v1"
 
 #: TrainConfig fields that change how a run executes, not what its steps compute (batches depend
 #: only on (seed, step)), so a run may resume or fork with other values of these.
-EXECUTION_FIELDS: frozenset[str] = frozenset({"steps", "workers", "prefetch", "torch_threads", "checkpoint_every", "device"})
+EXECUTION_FIELDS: frozenset[str] = frozenset(
+    {"steps", "workers", "prefetch", "torch_threads", "checkpoint_every", "device", "validate_every"}
+)
 
 #: Columns of curves.csv, in order.
 CURVE_COLUMNS: tuple[str, ...] = (
@@ -98,13 +101,14 @@ class TrainConfig:
     prefetch: int = 2
     frame_cache: int = 8
     torch_threads: int | None = None  # default: every core (data workers are mostly idle: a step costs far more)
+    validate_every: int = 0  # steps between validation diagnostics (0: only at the end, when sets are given)
     data: DataConfig = field(default_factory=DataConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
-        if self.steps < 0 or self.checkpoint_every < 1 or self.warmup_steps < 0:
-            raise ConfigError("TrainConfig needs steps >= 0, checkpoint_every >= 1 and warmup_steps >= 0")
+        if self.steps < 0 or self.checkpoint_every < 1 or self.warmup_steps < 0 or self.validate_every < 0:
+            raise ConfigError("TrainConfig needs steps >= 0, checkpoint_every >= 1, warmup_steps >= 0 and validate_every >= 0")
         if not self.lr > 0 or self.grad_clip <= 0 or self.weight_decay < 0:
             raise ConfigError(f"TrainConfig lr={self.lr}, grad_clip={self.grad_clip}, weight_decay={self.weight_decay}: must be > 0 (decay >= 0)")
         if self.device not in ("cpu", "cuda"):
@@ -205,6 +209,38 @@ def read_curves(path: str | Path) -> dict[str, np.ndarray]:
     return {name: data[:, i] for i, name in enumerate(header)}
 
 
+#: The validation diagnostics written per set into validation.csv (and plotted), last block of each stage.
+VALIDATION_COLUMNS: tuple[str, ...] = (
+    "coarse_corr_acc", "coarse_bal_acc", "coarse_loss_frac", "dense_corr_acc", "dense_bal_acc", "dense_loss_frac",
+)
+
+
+def _write_validation(path: Path, rows: list[dict[str, Any]]) -> None:
+    """validation.csv: one row per (step, set) with every metric of every block and its SE."""
+    keys = sorted({k for r in rows for k in r} - {"step", "set"})
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "set", *keys])
+        for r in rows:
+            w.writerow([int(r["step"]), r["set"], *(f"{float(r.get(k, math.nan)):.6g}" for k in keys)])
+    os.replace(tmp, path)
+
+
+def read_validation(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
+    """validation.csv as set name -> column -> (evaluations,) array (``step`` included)."""
+    with Path(path).open() as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], rows[1:]
+    out: dict[str, dict[str, list[float]]] = {}
+    for r in body:
+        d = out.setdefault(r[1], {k: [] for k in header if k != "set"})
+        for k, v in zip(header, r, strict=True):
+            if k != "set":
+                d[k].append(float(v))
+    return {name: {k: np.asarray(v) for k, v in cols.items()} for name, cols in out.items()}
+
+
 def _smooth(y: np.ndarray, window: int) -> np.ndarray:
     if len(y) < 2 or window <= 1:
         return y
@@ -226,7 +262,10 @@ def plot_curves(csv_path: str | Path, png_path: str | Path, title: str = "") -> 
     c = read_curves(csv_path)
     steps = c["step"]
     window = max(1, len(steps) // 20)
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    val_path = Path(csv_path).with_name("validation.csv")
+    val = read_validation(val_path) if val_path.is_file() else {}
+    fig, axes = plt.subplots(1, 3 if val else 2, figsize=(16.5 if val else 11, 4))
+    ax1, ax2 = axes[0], axes[1]
     for name, colour in (("loss", "k"), ("loss_coarse", "tab:blue"), ("loss_dense", "tab:orange")):
         ax1.plot(steps, c[name], color=colour, alpha=0.2, lw=0.8)
         ax1.plot(steps, _smooth(c[name], window), color=colour, label=name)
@@ -247,6 +286,23 @@ def plot_curves(csv_path: str | Path, png_path: str | Path, title: str = "") -> 
     ax2.set_ylim(0, 1)
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
+    if val:
+        ax3 = axes[2]
+        styles = {"seen": "-", "unseen": "--"}
+        for name, cols in val.items():
+            ls = styles.get(name, ":")
+            for metric, colour in (
+                ("coarse_corr_acc", "tab:blue"), ("dense_corr_acc", "tab:orange"),
+                ("coarse_bal_acc", "tab:green"), ("coarse_loss_frac", "tab:red"),
+            ):
+                if metric in cols:
+                    ax3.plot(cols["step"], cols[metric], ls, color=colour, marker=".", label=f"{name} {metric}")
+        ax3.axhline(1.0, color="grey", lw=0.5)
+        ax3.set_xlabel("step")
+        ax3.set_ylabel("validation (last block; loss / no-information level)")
+        ax3.set_ylim(0, 1.1)
+        ax3.legend(fontsize=7)
+        ax3.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -293,6 +349,7 @@ def train(
     progress: bool = True,
     extra_record: dict[str, Any] | None = None,
     init_from: str | Path | None = None,
+    validation: Callable[[WaldoConfig], Sequence[ValidationSet]] | None = None,
 ) -> TrainResult:
     """Train ``waldo_cfg``'s network on batches from ``world_factory`` for ``cfg.steps`` steps in total.
 
@@ -308,6 +365,12 @@ def train(
     augmentations for an ablation that shares the first steps. The network architecture and seed
     must match the parent's (its stored estimator config is then used, as on resume); the parent
     may also be network-only weights (fresh optimiser). The record names the parent and what differs.
+
+    ``validation``: builds the fixed validation sets (``waldo.train.validation``), called once with
+    the run's estimator config;
+    every ``cfg.validate_every`` steps and at the end each set is evaluated, the rows go to
+    ``validation.csv`` (and the curves PNG), and the last evaluation into the record's
+    ``validation`` (by set name, e.g. ``validation.unseen.coarse_corr_acc``).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -319,6 +382,7 @@ def train(
     net = build_network(waldo_cfg, seed=cfg.seed).to(device)
     optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, rows, wall_before = 0, [], 0.0
+    val_rows: list[dict[str, Any]] = []
     cfg_dict, waldo_dict = cfg.to_dict(), config_to_dict(waldo_cfg)
     fork_info: dict[str, Any] | None = None
     if init_from is not None and not ckpt_path.exists():
@@ -350,6 +414,7 @@ def train(
             optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"])
         start, rows, wall_before = int(state["step"]), [list(r) for r in state["curves"]], float(state["wall_s"])
+        val_rows = [dict(r) for r in state.get("validation", [])]
         fork_info = fork_info or state.get("forked_from")
         logger.info("resuming %s from step %d", out, start)
     elif resume:
@@ -371,15 +436,39 @@ def train(
             "train_config": cfg_dict,
             "waldo_config": waldo_dict,
             "curves": rows,
+            "validation": val_rows,
             "wall_s": wall(),
         }
         if fork_info is not None:
             state["forked_from"] = fork_info
         _atomic_torch_save(state, ckpt_path)
         _write_curves(out / "curves.csv", rows)
+        if val_rows:
+            _write_validation(out / "validation.csv", val_rows)
         if rows:
             plot_curves(out / "curves.csv", out / "curves.png", title=f"{cfg.preset}: step {step}")
 
+    val_sets: list[ValidationSet] = []
+    if validation is not None:
+        t_val = time.perf_counter()
+        val_sets = list(validation(waldo_cfg))
+        logger.info("validation sets %s built in %.0f s", {v.name: len(v) for v in val_sets}, time.perf_counter() - t_val)
+
+    def validate(step: int) -> None:
+        if any(r["step"] == step for r in val_rows):
+            return
+        for vset in val_sets:
+            t_val = time.perf_counter()
+            metrics = evaluate(net, vset, waldo_cfg, cfg.loss, device, seed=cfg.seed)
+            val_rows.append({"step": step, "set": vset.name, **metrics, "eval_s": time.perf_counter() - t_val})
+            logger.info(
+                "step %d validation %s: coarse corr %.3f (se %.3f), loss/no-info %.3f; dense corr %.3f",
+                step, vset.name, metrics.get("coarse_corr_acc", math.nan), metrics.get("coarse_corr_acc_se", math.nan),
+                metrics.get("coarse_loss_frac", math.nan), metrics.get("dense_corr_acc", math.nan),
+            )
+
+    if val_sets and start == 0 and not val_rows:
+        validate(0)  # the untrained network: the reference every curve starts from
     if start < cfg.steps:
         with BatchStream(
             world_factory, cfg.seed, waldo_cfg, cfg.data, cfg.augment, start_step=start,
@@ -395,10 +484,18 @@ def train(
                 done = time.perf_counter()
                 rows.append(_row(step, _lr_at(cfg, step), scalars, batch, done - t_step, t_step - t_wait))
                 bar.set_postfix(loss=f"{scalars['loss']:.3f}", acc=f"{scalars.get('fg_match_acc_coarse', math.nan):.2f}")
+                if val_sets and cfg.validate_every and (step + 1) % cfg.validate_every == 0:
+                    validate(step + 1)
                 if (step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps:
+                    if val_sets and step + 1 == cfg.steps:
+                        validate(step + 1)
                     save(step + 1)
     elif not ckpt_path.exists():
         save(0)
+    steps_done_now = int(rows[-1][0]) + 1 if rows else 0
+    if val_sets and not any(r["step"] == steps_done_now for r in val_rows):
+        validate(steps_done_now)
+        save(steps_done_now)
     final = _final_losses(rows)
     steps_done = int(rows[-1][0]) + 1 if rows else 0
     busy_s = sum(r[CURVE_COLUMNS.index("step_s")] + r[CURVE_COLUMNS.index("data_wait_s")] for r in rows)
@@ -417,6 +514,11 @@ def train(
         **({"forked_from": fork_info} if fork_info is not None else {}),
         **(extra_record or {}),
     }
+    if val_rows:
+        last_step = max(r["step"] for r in val_rows)
+        record["validation"] = {
+            r["set"]: {k: v for k, v in r.items() if k not in ("set",)} for r in val_rows if r["step"] == last_step
+        }
     weights = save_checkpoint(out / "final.pt", net.cpu(), waldo_cfg, meta=record)
     record_path = out / "run.json"
     _atomic_text(record_path, json.dumps(record, indent=2, default=float))

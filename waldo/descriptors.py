@@ -1,0 +1,105 @@
+"""Training-free geometric point descriptors (FPFH) fed into the point embedding.
+
+The paper's point features come from a pretrained foundation backbone (DINOv2 / ViT-B), which
+cannot be had here: the backbone learns from scratch on simulator data. A descriptor that needs
+no training gives the matcher a rotation-invariant local-shape signal from step 0, beside the
+learnt image features (issue 12). FPFH (Rusu et al., ICRA 2009) through Open3D:
+
+* computed in normalised units (points / object radius), so one radius serves every object size;
+* on a voxel-grid downsampling of each cloud (``VOXEL``), with every neighbour inside the radius
+  (no ``max_nn`` cap): the observed cloud (2048 points on the visible surface) and the model
+  cloud (all template points) have different densities, which the grid evens out, and a capped
+  neighbour count would shrink the effective radius of the denser one. Every point takes the
+  descriptor of its nearest grid point;
+* several radii concatenated (``radii``), each 33 bins scaled to [0, 1] and square-rooted
+  (Hellinger mapping: histogram distances become Euclidean ones, which a linear layer reads well);
+* normals must be oriented consistently on both sides: observed normals point towards the
+  camera, model normals outwards, which agree on every visible surface.
+
+The model side is fixed per object, so ``model_descriptors`` caches it (a bounded LRU keyed by the
+points array's identity), and inference and training index that one array.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+
+from waldo.errors import ObservationError
+from waldo.types import ObjectModel
+
+__all__ = ["FPFH_BINS", "descriptor_dim", "fpfh_descriptors", "model_descriptors"]
+
+FPFH_BINS = 33
+#: Voxel size of the cloud the histograms are computed on (normalised units: 1 = object radius).
+VOXEL = 0.06
+
+_MODEL_CACHE: OrderedDict[int, tuple[np.ndarray, tuple[float, ...], np.ndarray]] = OrderedDict()
+_MODEL_CACHE_SIZE = 128
+
+
+def descriptor_dim(radii: tuple[float, ...]) -> int:
+    """Width of the descriptor for ``radii`` (0 when descriptors are off)."""
+    return FPFH_BINS * len(radii)
+
+
+def fpfh_descriptors(
+    points: np.ndarray, normals: np.ndarray, radii: tuple[float, ...], voxel: float = VOXEL
+) -> np.ndarray:
+    """(N, 33 * len(radii)) float32 FPFH descriptors of points (N, 3) with normals (N, 3).
+
+    ``points`` in normalised units (``radii`` and ``voxel`` in the same units). The histograms are
+    computed on a ``voxel``-grid downsampling of the cloud (a few hundred points: cheap, and the
+    same sampling density on the observed and the model side) and each point takes the
+    descriptor of its nearest voxel point. Open3D runs single-threaded so several data workers
+    and the trainer do not oversubscribe the cores.
+    """
+    import open3d as o3d  # heavy import, only where descriptors are used
+
+    pts = np.asarray(points, dtype=np.float64)
+    nrm = np.asarray(normals, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape:
+        raise ObservationError(f"fpfh_descriptors needs points and normals of shape (N, 3); got {pts.shape} and {nrm.shape}")
+    if not radii:
+        return np.zeros((len(pts), 0), dtype=np.float32)
+    if not (np.isfinite(pts).all() and np.isfinite(nrm).all()):
+        raise ObservationError("fpfh_descriptors got non-finite points or normals; filter NaN depth before describing")
+    from scipy.spatial import cKDTree
+
+    cloud = o3d.geometry.PointCloud()
+    cloud.points = o3d.utility.Vector3dVector(pts)
+    cloud.normals = o3d.utility.Vector3dVector(nrm)
+    if voxel > 0:
+        cloud = cloud.voxel_down_sample(float(voxel))
+        cloud.normalize_normals()
+    previous = o3d.utility.get_max_threads() if hasattr(o3d.utility, "get_max_threads") else None
+    if previous is not None:
+        o3d.utility.set_max_threads(1)
+    try:
+        feats = []
+        for r in radii:
+            f = o3d.pipelines.registration.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamRadius(radius=float(r)))
+            feats.append(np.asarray(f.data, dtype=np.float32).T)  # (N, 33), each 11-bin group sums to 100
+    finally:
+        if previous is not None:
+            o3d.utility.set_max_threads(previous)
+    desc = np.sqrt(np.clip(np.concatenate(feats, axis=1), 0.0, None) / 100.0).astype(np.float32)
+    if voxel > 0:
+        _, nearest = cKDTree(np.asarray(cloud.points)).query(pts, k=1)
+        desc = desc[nearest]
+    return desc
+
+
+def model_descriptors(model: ObjectModel, radii: tuple[float, ...]) -> np.ndarray:
+    """(N, D) descriptors of every point of ``model.points_mm`` (normalised by its radius), cached."""
+    key = id(model.points_mm)
+    hit = _MODEL_CACHE.get(key)
+    if hit is not None and hit[0] is model.points_mm and hit[1] == tuple(radii):
+        _MODEL_CACHE.move_to_end(key)
+        return hit[2]
+    desc = fpfh_descriptors(model.points_mm / model.radius_mm, model.normals, tuple(radii))
+    _MODEL_CACHE[key] = (model.points_mm, tuple(radii), desc)  # the array is held: its id stays unique
+    while len(_MODEL_CACHE) > _MODEL_CACHE_SIZE:
+        _MODEL_CACHE.popitem(last=False)
+    return desc
