@@ -11,7 +11,7 @@ learnt image features (issue 12). FPFH (Rusu et al., ICRA 2009) through Open3D:
   cloud (all template points) have different densities, which the grid evens out, and a capped
   neighbour count would shrink the effective radius of the denser one. Every point takes the
   descriptor of its nearest grid point;
-* several radii concatenated (``radii``), each 33 bins scaled to [0, 1] and square-rooted
+* several radii concatenated (``radii``), each bin divided by 100 and square-rooted, so in [0, sqrt 2]
   (Hellinger mapping: histogram distances become Euclidean ones, which a linear layer reads well);
 * normals must be oriented consistently on both sides: observed normals point towards the
   camera, model normals outwards, which agree on every visible surface.
@@ -80,7 +80,8 @@ def fpfh_descriptors(
         feats = []
         for r in radii:
             f = o3d.pipelines.registration.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamRadius(radius=float(r)))
-            feats.append(np.asarray(f.data, dtype=np.float32).T)  # (N, 33), each 11-bin group sums to 100
+            # (N, 33): Open3D's three 11-bin angle histograms, each summing to 200 (own + neighbours' SPFH)
+            feats.append(np.asarray(f.data, dtype=np.float32).T)
     finally:
         if previous is not None:
             o3d.utility.set_max_threads(previous)

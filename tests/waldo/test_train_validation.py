@@ -1,0 +1,96 @@
+"""Learning diagnostics and the gradient path: validation sets, ``evaluate``, and a network that
+must overfit one fixed batch (a broken gradient path can never pass unnoticed)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from train_fixtures import tiny_config, tiny_world_factory
+
+from waldo.augment import AugmentConfig
+from waldo.model.factory import build_network
+from waldo.train.data import DataConfig, make_batch
+from waldo.train.loop import TrainConfig, read_validation, train, train_step
+from waldo.train.validation import build_validation_set, evaluate, no_information_loss
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    return tiny_world_factory(tmp_path_factory.mktemp("val_templates"))()
+
+
+def test_no_information_level_matches_the_token_plateau_figure():
+    # waldo/train/README.md: 3.33 nats per direction at 196 points, 20.0 for three coarse blocks
+    assert 3 * no_information_loss(196, 196) == pytest.approx(20.0, abs=0.05)
+
+
+def test_validation_set_is_fixed_and_evaluate_reports_every_block(world):
+    cfg = tiny_config()
+    data = DataConfig(batch_size=2, n_template_pairs=2)
+    a = build_validation_set(world, "seen", 5, 42, cfg, data)
+    b = build_validation_set(world, "seen", 5, 42, cfg, data)
+    assert len(a) == 5
+    np.testing.assert_array_equal(a.samples[3].obs.points, b.samples[3].obs.points)
+    net = build_network(cfg, seed=0)
+    m1 = evaluate(net, a, cfg, TrainConfig().loss)
+    m2 = evaluate(net, a, cfg, TrainConfig().loss)
+    assert m1 == pytest.approx(m2, nan_ok=True)  # deterministic
+    for stage in ("coarse", "dense"):
+        for metric in ("corr_acc", "bal_acc", "loss_frac"):
+            assert f"{stage}_{metric}" in m1 and f"{stage}_{metric}_se" in m1
+            assert f"{stage}_b1_{metric}" in m1
+    assert 0.0 <= m1["coarse_corr_acc"] <= 1.0 and 0.0 <= m1["coarse_bal_acc"] <= 1.0
+    # an untrained network spreads its mass evenly: above the base-rate level
+    assert m1["coarse_loss_frac"] > 1.0
+    assert net.training  # evaluate restores the mode
+
+
+def test_network_overfits_one_fixed_batch(world):
+    """The whole network, descriptors included, driven by the real loss: on one batch the coarse
+    loss must fall far below its no-information level and the matches must become right."""
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    tc = TrainConfig(lr=3e-3, warmup_steps=0, data=DataConfig(batch_size=2, n_template_pairs=2))
+    batch = make_batch(world, 0, 5, cfg, tc.data, AugmentConfig.preset("none"))
+    vset = build_validation_set(world, "one", 2, 5, cfg, tc.data, chunk=2)
+    net = build_network(cfg, seed=0)
+    opt = torch.optim.AdamW(net.parameters(), lr=tc.lr)
+    before = evaluate(net, vset, cfg, tc.loss)
+    first = train_step(net, opt, batch, cfg, tc, torch.device("cpu")).scalars()["loss_coarse"]
+    scalars: dict[str, float] = {}
+    for _ in range(60):
+        scalars = train_step(net, opt, batch, cfg, tc, torch.device("cpu")).scalars()
+    after = evaluate(net, vset, cfg, tc.loss)
+    levels = 3 * no_information_loss(cfg.matcher.coarse_points, cfg.matcher.coarse_points)
+    assert scalars["loss_coarse"] < 0.5 * first and scalars["loss_coarse"] < 0.6 * levels
+    assert scalars["fg_match_acc_coarse"] > 0.5  # the memorised batch's matches are right
+    # evaluated on other point subsets of the same frames (eval mode), the pose-conditioned dense
+    # stage has learnt too (the coarse stage memorised its own points, which need not transfer)
+    assert after["dense_loss_frac"] < before["dense_loss_frac"] - 0.5
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU"))])
+def test_train_with_validation_on_a_device_writes_curves_and_record(world, tmp_path, device):
+    """The --device path: every tensor of a step and of the diagnostics follows ``device``."""
+    cfg = tiny_config()
+    tc = TrainConfig(
+        steps=2, seed=1, workers=0, checkpoint_every=1, validate_every=1, device=device,
+        data=DataConfig(batch_size=2, n_template_pairs=2), augment=AugmentConfig.preset("none"),
+    )
+    factory = tiny_world_factory(tmp_path / "templates")
+
+    def sets(waldo_cfg):
+        w = factory()
+        return [build_validation_set(w, name, 3, seed, waldo_cfg, tc.data) for name, seed in (("seen", 1), ("unseen", 2))]
+
+    res = train(factory, tmp_path / "run", tc, cfg, progress=False, validation=sets)
+    val = read_validation(tmp_path / "run" / "validation.csv")
+    assert set(val) == {"seen", "unseen"}
+    assert list(val["seen"]["step"]) == [0, 1, 2]
+    import json
+
+    record = json.loads(res.record_path.read_text())
+    assert record["validation"]["unseen"]["step"] == 2
+    assert math.isfinite(record["validation"]["seen"]["coarse_loss_frac"])
+    assert (tmp_path / "run" / "curves.png").stat().st_size > 0
