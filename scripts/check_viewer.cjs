@@ -19,12 +19,15 @@ const { chromium } = require('playwright-core');
 const HARMLESS = [
   /net::ERR_(NAME_NOT_RESOLVED|INTERNET_DISCONNECTED|CONNECTION_REFUSED|ADDRESS_UNREACHABLE|TIMED_OUT|PROXY)/i,
   /^Failed to load resource/i,
+  /^TypeError: Failed to fetch/, // harmless only while no request to this machine failed (below)
+  /Failed to load examples: Failed to fetch/,
   /Software rasterizer detected/,
   /Unhandled egui viewport command: .* not implemented in web backend/,
   /^performance warning: READ-usage buffer was written/,
   /^using deprecated parameters for the initialization function/,
   /^found 0 values for "\w+" query/,
 ];
+const VIEWPORT = { width: 1600, height: 1000 };
 const SHOT_EVERY_MS = 5000;
 const STABLE_SHOTS = 4; // identical screenshots in a row = settled (15 s without a change)
 
@@ -38,13 +41,18 @@ async function main() {
     args: ['--no-sandbox', '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist',
       '--disable-background-networking', '--disable-component-update', '--disable-sync'],
   });
-  const page = await browser.newPage({ viewport: { width: 1600, height: 1000 } });
+  const page = await browser.newPage({ viewport: VIEWPORT });
   const t0 = Date.now();
   const messages = [];
   let nDebug = 0;
   page.on('console', (msg) => {
     if (msg.type() === 'debug' || msg.type() === 'trace') { nDebug += 1; return; } // wgpu/egui chatter
     messages.push({ t: (Date.now() - t0) / 1000, type: msg.type(), text: msg.text().trim() });
+  });
+  const failedLocal = [];
+  page.on('requestfailed', (req) => {
+    const host = new URL(req.url()).hostname;
+    if (host === '127.0.0.1' || host === 'localhost') failedLocal.push(`${req.url()}: ${req.failure() && req.failure().errorText}`);
   });
   page.on('pageerror', (err) => messages.push({ t: (Date.now() - t0) / 1000, type: 'pageerror', text: String(err) }));
   await page.goto(url, { waitUntil: 'load', timeout: 120000 });
@@ -90,21 +98,29 @@ async function main() {
     }
   };
   await save('viewer_last_instance.png');
-  // step the time cursor back one scene (rerun's arrow-key shortcut) and look again
-  await page.mouse.click(800, 500);
-  await page.keyboard.press('ArrowLeft');
-  await page.waitForTimeout(8000);
-  await save('viewer_previous_instance.png');
+  // pause the playback (it follows the newest data), then put the time cursor on the first scene:
+  // the pause button and the time slider's left end in the collapsed time panel at the bottom
+  const y = VIEWPORT.height - 14;
+  await page.mouse.click(25, y);
+  await page.waitForTimeout(2000);
+  await page.mouse.click(Math.round(0.226 * VIEWPORT.width), y);
+  await page.waitForTimeout(15000);
+  await save('viewer_first_instance.png');
+  // the notification panel (the bell at the top right): warnings and errors the viewer collected
+  await page.mouse.click(VIEWPORT.width - 105, 17);
+  await page.waitForTimeout(15000);
+  await save('viewer_notifications.png');
   await browser.close();
 
   const problems = messages.filter((m) => (m.type === 'error' || m.type === 'warning' || m.type === 'pageerror')
     && !HARMLESS.some((re) => re.test(m.text)));
+  for (const f of failedLocal) problems.push({ t: null, type: 'requestfailed', text: f });
   fs.writeFileSync(path.join(outDir, 'console.txt'), messages.map((m) => `${m.t.toFixed(1)}s ${m.type}: ${m.text}`).join('\n') + '\n');
   const result = { url, load_s: settledAt, settled: settledAt !== null, screenshots: shots, busy_screenshots: busyShots, n_debug_messages: nDebug, problems };
   fs.writeFileSync(path.join(outDir, 'result.json'), JSON.stringify(result, null, 2) + '\n');
   console.log(`viewer settled after ${settledAt === null ? 'never (timeout)' : settledAt.toFixed(0) + ' s'}; `
     + `${messages.length} console messages, ${problems.length} problems; screenshots: ${shots.join(', ')}`);
-  for (const m of problems) console.log(`  PROBLEM ${m.t.toFixed(1)}s ${m.type}: ${m.text}`);
+  for (const m of problems) console.log(`  PROBLEM ${m.t === null ? '' : m.t.toFixed(1) + 's '}${m.type}: ${m.text.split('\n')[0]}`);
   process.exit(settledAt !== null && problems.length === 0 ? 0 : 1);
 }
 

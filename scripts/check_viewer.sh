@@ -6,7 +6,8 @@
 # Serves the recording with the project's rerun (web viewer and gRPC on 127.0.0.1 only), loads
 # it in headless Debian Chromium (software WebGL) driven by npm's playwright-core, waits until
 # the page stops changing, saves screenshots and the browser console under OUT_DIR (default:
-# beside the recording), and exits non-zero on any viewer warning or error. Not part of the
+# beside the recording), and exits non-zero on any viewer warning or error: in the console, or
+# a view's red error badge in the screenshots (scripts/viewer_error_badges.py). Not part of the
 # test suite: a software-rendered load takes a minute or more. Make a small recording first:
 #
 #   waldo-bench sweep --methods waldo,sam6d --deciles 2,5,8 --per-decile 1 --pick --rerun --out runs/viewer_check
@@ -22,10 +23,18 @@ OUT=${2:-$(dirname "$RRD")/viewer_screenshots}
 TIMEOUT_S=${CHECK_VIEWER_TIMEOUT_S:-600}
 WEB_PORT=${CHECK_VIEWER_WEB_PORT:-9091}
 GRPC_PORT=${CHECK_VIEWER_GRPC_PORT:-9877}
-RERUN=${RERUN:-.venv/bin/rerun}
+PYTHON=${PYTHON:-.venv/bin/python}
 
 [ -f "$RRD" ] || { echo "check_viewer: no recording at $RRD (make one with waldo-bench sweep ... --rerun)" >&2; exit 2; }
-[ -x "$RERUN" ] || { echo "check_viewer: $RERUN not found (bash scripts/setup.sh installs the venv)" >&2; exit 2; }
+# the rerun binary itself, not the .venv/bin/rerun wrapper: killing the wrapper would leave the server running
+RERUN=$("$PYTHON" -c 'import os, rerun_cli; print(os.path.join(os.path.dirname(rerun_cli.__file__), "rerun"))') \
+    || { echo "check_viewer: no rerun-sdk in $PYTHON (bash scripts/setup.sh installs the venv)" >&2; exit 2; }
+for port in "$WEB_PORT" "$GRPC_PORT"; do
+    if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then
+        echo "check_viewer: port $port is in use (another viewer?); set CHECK_VIEWER_WEB_PORT / CHECK_VIEWER_GRPC_PORT" >&2
+        exit 2
+    fi
+done
 
 apt_install() {
     if [ "$(id -u)" != 0 ]; then
@@ -44,7 +53,7 @@ fi
 mkdir -p "$OUT"
 "$RERUN" --serve-web --bind 127.0.0.1 --web-viewer-port "$WEB_PORT" --port "$GRPC_PORT" "$RRD" >"$OUT/rerun_server.log" 2>&1 &
 SERVER_PID=$!
-trap 'kill "$SERVER_PID" 2>/dev/null || true' EXIT
+trap 'kill "$SERVER_PID" 2>/dev/null || true; wait "$SERVER_PID" 2>/dev/null || true' EXIT
 
 for _ in $(seq 1 60); do  # wait for the web viewer's HTTP port
     if (exec 3<>"/dev/tcp/127.0.0.1/$WEB_PORT") 2>/dev/null; then break; fi
@@ -54,4 +63,14 @@ done
 
 URL="http://127.0.0.1:${WEB_PORT}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A${GRPC_PORT}%2Fproxy&renderer=webgl"
 echo "check_viewer: $RRD ($(du -h "$RRD" | cut -f1)) -> $URL"
-NODE_PATH="$PWD/scripts/.viewer/node_modules" node scripts/check_viewer.cjs "$URL" "$OUT" "$TIMEOUT_S"
+rc=0
+NODE_PATH="$PWD/scripts/.viewer/node_modules" node scripts/check_viewer.cjs "$URL" "$OUT" "$TIMEOUT_S" || rc=$?
+# view errors (the red "!" badge) are drawn on the canvas and never reach the console
+shots=("$OUT"/viewer_*.png)
+if [ -e "${shots[0]}" ]; then
+    "$PYTHON" scripts/viewer_error_badges.py "${shots[@]}" || rc=1
+else
+    rc=1
+fi
+if [ "$rc" = 0 ]; then echo "check_viewer: ok ($OUT)"; else echo "check_viewer: FAILED ($OUT)" >&2; fi
+exit "$rc"

@@ -20,7 +20,9 @@ viewer cannot draw 3D archetypes under a pinhole projection.
 from __future__ import annotations
 
 import zlib
+from collections.abc import Sequence
 
+import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -37,6 +39,7 @@ __all__ = [
     "SEGMENTATION",
     "WORLD",
     "default_blueprint",
+    "eye_near",
     "gripper_rgb",
     "method_part",
     "method_path",
@@ -89,10 +92,20 @@ def method_path(method: str) -> str:
     return f"{WORLD}/{method_part(method)}"
 
 
-def default_blueprint() -> rrb.Blueprint:
+def eye_near(target_m: Sequence[float], camera_m: Sequence[float]) -> rrb.EyeControls3D:
+    """A 3D eye close to the target, from the camera's side but 35 degrees around it (so that
+    depth errors show), z up."""
+    target = np.asarray(target_m, dtype=np.float64)
+    offset = 0.5 * (np.asarray(camera_m, dtype=np.float64) - target)
+    a = np.deg2rad(35.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    return rrb.EyeControls3D(position=(target + rot @ offset).tolist(), look_target=target.tolist(), eye_up=[0.0, 0.0, 1.0])
+
+
+def default_blueprint(eye: rrb.EyeControls3D | None = None) -> rrb.Blueprint:
     """Tab "instances": 3D scene without the depth cloud, RGB with segmentation at low opacity,
     depth, the label and per-instance scalars; tab "per decile": bar charts that do not depend
-    on the selected time."""
+    on the selected time. ``eye``: where the 3D view starts (default: rerun's, the whole scene)."""
     scene = rrb.Horizontal(
         rrb.Vertical(
             rrb.Spatial3DView(
@@ -100,6 +113,7 @@ def default_blueprint() -> rrb.Blueprint:
                 origin=WORLD,
                 # the depth image would be back-projected into a wall of points out to the far plane
                 contents=[f"+ {WORLD}/**", f"- {DEPTH}", f"- {SEGMENTATION}"],
+                eye_controls=eye,
             ),
             rrb.TimeSeriesView(name="per instance: visibility, correctness, pick", origin=METRICS),
             row_shares=[3, 1],

@@ -45,7 +45,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-_MAX_MESH_FACES = 3000
+_MAX_MESH_FACES = 2500
 _HYPOTHESIS_POINTS = 200
 # far-plane pixels (no surface hit) read ~20 m; anything beyond this is not the table scene
 _MAX_DEPTH_M = 3.0
@@ -107,6 +107,11 @@ def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, max_faces: int = _MAX_
     unreferenced vertices; the normals are area-weighted face normals."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
+    # texture seams split vertices (a scanned mesh had 4x as many as positions): merge them so that
+    # the simplifier sees one surface and the normals are smooth across seams
+    v, inverse = np.unique(np.round(v, 6), axis=0, return_inverse=True)
+    f = inverse.reshape(-1)[f]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
     if len(f) > max_faces:
         try:
             import open3d as o3d
@@ -179,7 +184,7 @@ class SweepRecorder:
         self._rec.save(str(self.path))
         if recording_name:
             self._rec.send_recording_name(recording_name)
-        self._rec.send_blueprint(bp.default_blueprint())
+        self._blueprint_sent = False  # sent with the first scene, whose target the 3D view starts at
         self._rec.log(bp.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._models: dict[str, _Model] = {}
         self._model_entities: dict[str, str] = {}  # entity path -> model key, each logged static once
@@ -232,6 +237,10 @@ class SweepRecorder:
         model_key = self._model_key(scene)
         model = self._model(model_key, scene)
         R_gt, t_gt = _pose_m(scene.T_world_cam_mm, scene.R_gt, scene.t_gt_mm)
+        if not self._blueprint_sent:  # the 3D view starts near the first target (the table is small)
+            camera_m = np.asarray(scene.T_world_cam_mm, dtype=np.float64)[:3, 3] / 1000.0
+            rec.send_blueprint(bp.default_blueprint(eye=bp.eye_near(t_gt, camera_m)))
+            self._blueprint_sent = True
         active: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         gt_entity = f"{bp.GROUND_TRUTH}/{model_key}"
         self._ensure_model_entity(gt_entity, model_key, model, bp.GT_RGBA, step, t_gt)
@@ -262,7 +271,8 @@ class SweepRecorder:
                 hyps = [model.sample_m @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64).reshape(3) / 1000.0
                         for R, t in item.hypotheses]
                 pts = _cam_points_to_world_m(scene.T_world_cam_mm, np.concatenate(hyps) * 1000.0)
-                rec.log(f"{root}/hypotheses", rr.Points3D(pts.astype(np.float32), colors=[(*colour, 110)], radii=0.001))
+                light = tuple(int(0.5 * c + 0.5 * 255) for c in colour)  # paler than the estimate
+                rec.log(f"{root}/hypotheses", rr.Points3D(pts.astype(np.float32), colors=[light], radii=0.0007))
                 logged.add(f"{root}/hypotheses")
             if item.gripper_path_world_m is not None and len(item.gripper_path_world_m) > 1:
                 path = np.asarray(item.gripper_path_world_m, dtype=np.float32)
@@ -315,7 +325,8 @@ class SweepRecorder:
         depth_range = None if not len(valid) else (float(np.percentile(valid, 1)), float(np.percentile(valid, 99)) + 1.0)
         rec.log(bp.DEPTH, rr.DepthImage(depth_mm, meter=1000.0, colormap="turbo", depth_range=depth_range))
         # Instance index i is class id i + 1 so that background (-1) becomes 0 = unlabelled.
-        rec.log(bp.SEGMENTATION, rr.SegmentationImage((np.asarray(scene.segmentation) + 1).astype(np.uint16)))
+        classes = np.asarray(scene.segmentation) + 1
+        rec.log(bp.SEGMENTATION, rr.SegmentationImage(classes.astype(np.uint8 if classes.max(initial=0) < 256 else np.uint16)))
 
     def _model_key(self, scene: InstanceLog) -> str:
         if scene.model_name:
@@ -408,6 +419,9 @@ class SweepRecorder:
 
     def close(self) -> None:
         self._flush_held()
+        if not self._blueprint_sent:
+            self._rec.send_blueprint(bp.default_blueprint())
+            self._blueprint_sent = True
         self._rec.flush()
         self._rec.disconnect()
 
