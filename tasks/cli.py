@@ -66,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"waldo-bench {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"waldo-bench {args.command}: interrupted; completed outputs are kept, rerun to resume", file=sys.stderr)
+        # train resumes only when asked (--resume); the other commands resume by rerunning as they were
+        how = "rerun the same command with --resume to continue" if args.command == "train" else "rerun the same command to resume"
+        print(f"waldo-bench {args.command}: interrupted; completed outputs are kept, {how}", file=sys.stderr)
         return 130
     finally:
         if quiet_before is None:

@@ -281,8 +281,11 @@ def _run(args: argparse.Namespace) -> int:
     from waldo.train.data import DataConfig
     from waldo.train.loop import TrainConfig, train
 
+    if args.steps < 1 and not args.resume:
+        # a 0-step run would write an untrained final.pt that looks like a result
+        raise ConfigError(f"--steps {args.steps}: pass at least 1 step (with --resume, the total to reach)")
     if args.steps < 0:
-        raise ConfigError(f"--steps {args.steps}: pass 0 or more steps")
+        raise ConfigError(f"--steps {args.steps}: pass the total number of steps to reach")
     if args.batch < 1:
         raise ConfigError(f"--batch {args.batch}: pass at least 1 instance per step")
     if args.workers < 0:

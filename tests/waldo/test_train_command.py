@@ -15,7 +15,7 @@ def test_train_command_runs_on_simulated_scenes(tmp_path, capsys):
     argv = [
         "train", "--preset", "sam6d", "--config", str(config), "--out", str(out), "--steps", "2", "--batch", "1",
         "--workers", "0", "--objects", "bbq_sauce", "--procedural", "1", "--width", "160", "--height", "120",
-        "--template-pairs", "1", "--cache-dir", str(tmp_path / "cache"), "--no-progress",
+        "--template-pairs", "1", "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--validation-size", "0",
     ]
     assert main(argv) == 0
     for name in ("checkpoint.pt", "curves.csv", "curves.png", "run.json", "final.pt"):
@@ -35,6 +35,23 @@ def test_train_command_refuses_test_split_objects(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "025_mug" in err and "test split" in err
+
+
+def test_train_command_refuses_zero_steps(tmp_path, capsys):
+    assert main(["train", "--preset", "waldo", "--out", str(tmp_path / "x"), "--steps", "0"]) == 2
+    assert "at least 1 step" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()  # no untrained final.pt
+
+
+def test_interrupted_train_says_to_resume_with_the_flag(tmp_path, capsys, monkeypatch):
+    import tasks.commands.train as train_command
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_command, "make_sim_world", interrupted)
+    assert main(["train", "--preset", "waldo", "--out", str(tmp_path / "x"), "--steps", "3"]) == 130
+    assert "--resume" in capsys.readouterr().err
 
 
 def test_ship_copies_weights_and_record_and_enforces_the_size_limit(tmp_path):

@@ -84,6 +84,16 @@ def test_resume_reproduces_the_uninterrupted_run(world_factory, full_run, tmp_pa
         train(world_factory, part, dataclasses.replace(_cfg(4), lr=5e-4), tiny_config(), resume=True, progress=False)
 
 
+def test_resume_with_other_settings_names_the_field(world_factory, full_run, tmp_path):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(full_run[0], out)
+    other = dataclasses.replace(_cfg(4), data=DataConfig(batch_size=1, n_template_pairs=2))
+    with pytest.raises(ConfigError, match=r"data\.batch_size: 2 -> 1"):
+        train(world_factory, out, other, tiny_config(), resume=True, progress=False)
+
+
 def test_bad_device_and_config_errors():
     with pytest.raises(ConfigError, match="device"):
         TrainConfig(device="tpu")

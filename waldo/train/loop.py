@@ -395,9 +395,9 @@ def train(
         saved_cfg = {k: v for k, v in state["train_config"].items() if k not in EXECUTION_FIELDS}
         now_cfg = {k: v for k, v in cfg_dict.items() if k not in EXECUTION_FIELDS}
         if saved_cfg != now_cfg:
-            diff = sorted(k for k in set(saved_cfg) | set(now_cfg) if saved_cfg.get(k) != now_cfg.get(k))
+            detail = ", ".join(_dict_diff(saved_cfg, now_cfg))  # "field: the run's value -> this command's"
             raise ConfigError(
-                f"{ckpt_path} was made with other training settings (differs in {diff}); "
+                f"{ckpt_path} was made with other training settings ({detail}); "
                 "resume with the same settings or choose another --out"
             )
         if state["waldo_config"] != waldo_dict:
