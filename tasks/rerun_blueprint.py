@@ -92,11 +92,12 @@ def method_path(method: str) -> str:
     return f"{WORLD}/{method_part(method)}"
 
 
-def eye_near(target_m: Sequence[float], camera_m: Sequence[float]) -> rrb.EyeControls3D:
-    """A 3D eye close to the target, from the camera's side but 35 degrees around it (so that
-    depth errors show), z up."""
+def eye_near(target_m: Sequence[float], camera_m: Sequence[float], radius_m: float) -> rrb.EyeControls3D:
+    """A 3D eye about five object radii from the target, from the camera's side but 35 degrees
+    around it (so that depth errors show), z up."""
     target = np.asarray(target_m, dtype=np.float64)
-    offset = 0.5 * (np.asarray(camera_m, dtype=np.float64) - target)
+    offset = np.asarray(camera_m, dtype=np.float64) - target
+    offset *= min(1.0, max(5.0 * radius_m, 0.2) / max(float(np.linalg.norm(offset)), 1e-6))
     a = np.deg2rad(35.0)
     rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
     return rrb.EyeControls3D(position=(target + rot @ offset).tolist(), look_target=target.tolist(), eye_up=[0.0, 0.0, 1.0])

@@ -239,7 +239,8 @@ class SweepRecorder:
         R_gt, t_gt = _pose_m(scene.T_world_cam_mm, scene.R_gt, scene.t_gt_mm)
         if not self._blueprint_sent:  # the 3D view starts near the first target (the table is small)
             camera_m = np.asarray(scene.T_world_cam_mm, dtype=np.float64)[:3, 3] / 1000.0
-            rec.send_blueprint(bp.default_blueprint(eye=bp.eye_near(t_gt, camera_m)))
+            radius_m = float(np.max(np.linalg.norm(model.vertices_m, axis=1)))
+            rec.send_blueprint(bp.default_blueprint(eye=bp.eye_near(t_gt, camera_m, radius_m)))
             self._blueprint_sent = True
         active: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         gt_entity = f"{bp.GROUND_TRUTH}/{model_key}"
