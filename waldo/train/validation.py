@@ -5,9 +5,10 @@ world: the seen training objects, or the unseen test split (built outside waldo,
 imports the simulator). ``evaluate`` runs the network over it without gradients and reports, per
 block and per stage:
 
-* ``corr_acc``: the share of foreground observed points whose arg-max model point lies within
-  ``0.1 x diameter`` (0.2 in radius units) of the true corresponding location, symmetry-aware
-  (the best of the object's symmetric GT poses, per sample);
+* ``corr_acc``: the share of foreground observed points whose arg-max model point (the token
+  column left out) lies within ``0.1 x diameter`` (0.2 in radius units) of the true
+  corresponding location, symmetry-aware (the best of the object's symmetric GT poses, per
+  sample). A random model point scores about 0.03;
 * ``bal_acc``: balanced foreground/background accuracy of the rows (observed points): the mean
   of the foreground recall (arg-max is a model point) and the background recall (arg-max is the
   token);
@@ -98,9 +99,12 @@ def _per_sample_metrics(
     obs_labels, model_labels, obs_in_model = correspondence_labels(obs, model, R, t, loss_cfg.threshold, sym)
     loss, _ = matching_loss(logits, obs_labels, model_labels, loss_cfg.balance)
     pred = logits[:, 1:, :].argmax(dim=2)  # (B, No) in [0, Nm]; 0 = token
-    pred_pts = torch.gather(model, 1, (pred - 1).clamp_min(0)[..., None].expand(-1, -1, 3))  # (B, No, 3)
+    # the arg-max *model point* (token excluded): the matching quality, apart from the token decision
+    # that bal_acc measures (at the token plateau every row's overall arg-max is the token)
+    match = logits[:, 1:, 1:].argmax(dim=2)  # (B, No) in [0, Nm)
+    match_pts = torch.gather(model, 1, match[..., None].expand(-1, -1, 3))  # (B, No, 3)
     fg = obs_labels > 0  # (B, S, No)
-    close = (pred[:, None] > 0) & ((pred_pts[:, None] - obs_in_model).norm(dim=-1) < CORR_THRESHOLD)
+    close = (match_pts[:, None] - obs_in_model).norm(dim=-1) < CORR_THRESHOLD
     n_fg = fg.sum(dim=2).float()
     acc_v = (close & fg).sum(dim=2).float() / n_fg.clamp_min(1.0)  # (B, S)
     acc_v = torch.where(n_fg > 0, acc_v, torch.full_like(acc_v, -1.0))
