@@ -19,15 +19,36 @@ from waldo.errors import WaldoError, WeightsError
 from waldo.model.factory import build_network
 from waldo.model.network import WaldoNet
 
-__all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "architecture_mismatch", "default_weights_path"]
+__all__ = [
+    "FORMAT", "save_checkpoint", "load_checkpoint", "architecture_mismatch", "with_architecture_of", "default_weights_path",
+]
 
 FORMAT = "waldo-checkpoint-v1"
 
 #: Config fields that shape the parameters; everything else may differ at inference.
 _ARCH_FIELDS = {
     "backbone": ("image_size", "patch_size", "width", "depth", "heads", "feature_blocks", "out_dim", "patch_stem"),
-    "matcher": ("width", "heads", "ffn_mult", "geo_embed_dim", "coarse_blocks", "dense_blocks", "dense_width", "dense_heads", "sa_radii", "token_layout"),
+    "matcher": (
+        "width", "heads", "ffn_mult", "geo_embed_dim", "coarse_blocks", "dense_blocks", "dense_width", "dense_heads", "sa_radii",
+        "token_layout", "descriptor_radii",
+    ),
 }
+
+
+def with_architecture_of(config: WaldoConfig, saved: WaldoConfig) -> WaldoConfig:
+    """``config`` with every parameter-shaping field taken from ``saved`` (a checkpoint's config):
+    the network keeps the architecture it was trained with, the inference switches are ``config``'s.
+    The token layout is what tells WALDO weights from SAM-6D ones, so a different one is refused."""
+    if config.matcher.token_layout != saved.matcher.token_layout:
+        raise WeightsError(
+            f"these weights have {saved.matcher.token_layout!r} tokens but {config.name!r} uses "
+            f"{config.matcher.token_layout!r} ones: they belong to the other method (waldo: separate, sam6d: shared)"
+        )
+    d, ds = config_to_dict(config), config_to_dict(saved)
+    for section, names in _ARCH_FIELDS.items():
+        for n in names:
+            d[section][n] = ds[section][n]
+    return config_from_dict(d)
 
 
 def default_weights_path(preset_name: str) -> Path:
@@ -64,12 +85,16 @@ def save_checkpoint(path: str | Path, net: WaldoNet, config: WaldoConfig, meta: 
 
 
 def load_checkpoint(
-    path: str | Path, config: WaldoConfig | None = None, map_location: str | torch.device = "cpu"
+    path: str | Path,
+    config: WaldoConfig | None = None,
+    map_location: str | torch.device = "cpu",
+    adopt_architecture: bool = False,
 ) -> tuple[WaldoNet, WaldoConfig, dict[str, Any]]:
     """Load a network saved by ``save_checkpoint`` (``weights_only=True``: no code is unpickled).
 
-    With ``config``, its parameter-shaping fields must equal the checkpoint's; the returned config
-    is ``config`` (so inference switches such as K or the sampling mode may differ), else the
+    With ``config``, its parameter-shaping fields must equal the checkpoint's (or, with
+    ``adopt_architecture``, are taken from the checkpoint: ``with_architecture_of``); the returned
+    config is ``config`` (so inference switches such as K or the sampling mode may differ), else the
     checkpoint's own.
     """
     path = Path(path)
@@ -87,6 +112,8 @@ def load_checkpoint(
         saved = config_from_dict(payload["config"])
     except WaldoError as exc:
         raise WeightsError(f"checkpoint {path} has an invalid config: {exc}") from exc
+    if config is not None and adopt_architecture:
+        config = with_architecture_of(config, saved)
     if config is not None:
         diff = architecture_mismatch(config, saved)
         if diff:

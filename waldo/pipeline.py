@@ -90,7 +90,9 @@ def resolve_network(
 ) -> tuple[WaldoNet, WaldoConfig, str]:
     """The network for ``weights``: a ``WaldoNet``, a checkpoint path, ``"random"`` (explicit
     random initialisation, for smoke tests), or None (the shipped ``waldo/weights/<preset>.pt``).
-    Returns (net, config, description). Missing default weights raise ``WeightsError``."""
+    Loaded weights keep their own architecture (image size, widths, descriptors), with ``config``'s
+    inference switches. Returns (net, config, description). Missing default weights raise
+    ``WeightsError``."""
     if isinstance(weights, WaldoNet):
         return weights.eval(), config, "in-memory network"
     if isinstance(weights, str) and weights == "random":
@@ -105,7 +107,9 @@ def resolve_network(
                 "or pass --weights random explicitly for a smoke test"
             )
         weights = path
-    net, cfg, _ = load_checkpoint(weights, config)
+    # The weights keep the architecture they were trained with (a preset's architecture is what
+    # `waldo-bench train` builds next); the preset contributes the inference switches.
+    net, cfg, _ = load_checkpoint(weights, config, adopt_architecture=True)
     return net, cfg, str(weights)
 
 
