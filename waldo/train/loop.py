@@ -49,7 +49,7 @@ from waldo.matching import forward_train
 from waldo.model.factory import build_network, count_parameters
 from waldo.train.data import BatchStream, DataConfig, TrainBatch, TrainingWorld
 from waldo.train.loss import BlockLogits, LossBreakdown, LossConfig, multi_block_loss
-from waldo.train.validation import ValidationSet, evaluate
+from waldo.train.validation import METRICS_VERSION, ValidationSet, evaluate
 
 __all__ = ["TrainConfig", "TrainResult", "CURVE_COLUMNS", "train", "train_step", "plot_curves", "read_curves"]
 
@@ -454,12 +454,17 @@ def train(
         val_sets = list(validation(waldo_cfg))
         logger.info("validation sets %s built in %.0f s", {v.name: len(v) for v in val_sets}, time.perf_counter() - t_val)
 
+    def validated(step: int) -> bool:
+        return any(r["step"] == step and r.get("metrics_version", 1) == METRICS_VERSION for r in val_rows)
+
     def validate(step: int) -> None:
-        if any(r["step"] == step for r in val_rows):
+        if validated(step):
             return
         for vset in val_sets:
             t_val = time.perf_counter()
             metrics = evaluate(net, vset, waldo_cfg, cfg.loss, device, seed=cfg.seed)
+            # an older metric version of the same evaluation is replaced, not kept twice
+            val_rows[:] = [r for r in val_rows if not (r["step"] == step and r["set"] == vset.name)]
             val_rows.append({"step": step, "set": vset.name, **metrics, "eval_s": time.perf_counter() - t_val})
             logger.info(
                 "step %d validation %s: coarse corr %.3f (se %.3f), loss/no-info %.3f; dense corr %.3f",
@@ -493,7 +498,7 @@ def train(
     elif not ckpt_path.exists():
         save(0)
     steps_done_now = int(rows[-1][0]) + 1 if rows else 0
-    if val_sets and not any(r["step"] == steps_done_now for r in val_rows):
+    if val_sets and not validated(steps_done_now):
         validate(steps_done_now)
         save(steps_done_now)
     final = _final_losses(rows)

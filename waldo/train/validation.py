@@ -35,10 +35,14 @@ from waldo.matching import TrainingSample, forward_train
 from waldo.train.data import DataConfig, TrainingWorld, make_batch
 from waldo.train.loss import LossConfig, correspondence_labels, matching_loss
 
-__all__ = ["CORR_THRESHOLD", "ValidationSet", "build_validation_set", "evaluate", "no_information_loss"]
+__all__ = ["CORR_THRESHOLD", "METRICS_VERSION", "ValidationSet", "build_validation_set", "evaluate", "no_information_loss"]
 
 #: 0.1 x diameter in radius-normalised units.
 CORR_THRESHOLD = 0.2
+
+#: Version of the metric definitions (2: ``corr_acc`` leaves the token column out). Rows of an
+#: older version are re-evaluated where a run validates the same step again.
+METRICS_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -168,7 +172,7 @@ def evaluate(
                         per.setdefault(f"{stage}_b{b}_{k}", []).append(v.cpu().numpy())
     finally:
         net.train(was_training)
-    result: dict[str, float] = {"samples": float(len(vset))}
+    result: dict[str, float] = {"samples": float(len(vset)), "metrics_version": float(METRICS_VERSION)}
     for key, chunks in per.items():
         values = np.concatenate(chunks).astype(np.float64)
         stage = key.split("_")[0]
