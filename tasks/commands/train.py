@@ -347,6 +347,7 @@ def _ship(weights: Path, preset_name: str, target: Path | None = None) -> Path:
 
     The copy is refused above 50 MB (the repository's limit per shipped checkpoint).
     """
+    from waldo.atomic import atomic_open
     from waldo.checkpoint import default_weights_path
     from waldo.errors import WeightsError
 
@@ -361,8 +362,7 @@ def _ship(weights: Path, preset_name: str, target: Path | None = None) -> Path:
         if curves.is_file():
             copies.append((curves, target.with_name(f"{target.stem}_curves{ext}")))
     for src, dst in copies:
-        tmp = dst.with_name(dst.name + ".tmp")
-        shutil.copyfile(src, tmp)
-        tmp.replace(dst)
+        with atomic_open(dst, "wb") as fh, src.open("rb") as fin:  # a per-process temp name, then replace
+            shutil.copyfileobj(fin, fh)
     log.info("shipped %s (%.1f MB) and its record to %s", weights.name, size_mb, target.parent)
     return target

@@ -41,6 +41,7 @@ import torch
 import torch._dynamo  # noqa: F401, E402  (order matters, see above)
 from tqdm import tqdm
 
+from waldo.atomic import atomic_open, temp_path_for, write_text_atomic
 from waldo.augment import AugmentConfig
 from waldo.checkpoint import architecture_mismatch, save_checkpoint
 from waldo.config import WaldoConfig, config_from_dict, config_to_dict
@@ -179,25 +180,20 @@ def train_step(
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_open(path, "wb") as fh:
+        torch.save(obj, fh)
 
 
 def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(path, text)
 
 
 def _write_curves(path: Path, rows: list[list[float]]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(CURVE_COLUMNS)
         for row in rows:
             w.writerow([int(row[0])] + [f"{v:.6g}" for v in row[1:]])
-    os.replace(tmp, path)
 
 
 def read_curves(path: str | Path) -> dict[str, np.ndarray]:
@@ -218,13 +214,11 @@ VALIDATION_COLUMNS: tuple[str, ...] = (
 def _write_validation(path: Path, rows: list[dict[str, Any]]) -> None:
     """validation.csv: one row per (step, set) with every metric of every block and its SE."""
     keys = sorted({k for r in rows for k in r} - {"step", "set"})
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["step", "set", *keys])
         for r in rows:
             w.writerow([int(r["step"]), r["set"], *(f"{float(r.get(k, math.nan)):.6g}" for k in keys)])
-    os.replace(tmp, path)
 
 
 def read_validation(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
@@ -307,7 +301,7 @@ def plot_curves(csv_path: str | Path, png_path: str | Path, title: str = "") -> 
         fig.suptitle(title)
     fig.tight_layout()
     png_path = Path(png_path)
-    tmp = png_path.with_name(png_path.name + ".tmp.png")
+    tmp = temp_path_for(png_path).with_suffix(".tmp.png")  # matplotlib picks the format from the suffix
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
     os.replace(tmp, png_path)
