@@ -106,6 +106,10 @@ async function main() {
   await page.mouse.click(Math.round(0.226 * VIEWPORT.width), y);
   await page.waitForTimeout(15000);
   await save('viewer_first_instance.png');
+  // the blueprint's second tab ("per decile", right of "instances" at the top left)
+  await page.mouse.click(130, 50);
+  await page.waitForTimeout(10000);
+  await save('viewer_per_decile.png');
   // the notification panel (the bell at the top right): warnings and errors the viewer collected
   await page.mouse.click(VIEWPORT.width - 105, 17);
   await page.waitForTimeout(15000);

@@ -403,8 +403,8 @@ class SweepRecorder:
             self._methods.append(method)
         n = max(1, len(self._methods))
         width = 8.0 / n
-        offset = (self._methods.index(method) - (n - 1) / 2) * width
-        xs = [10.0 * d + 5.0 + offset for d, v in enumerate(values) if v is not None]
+        # the viewer draws a bar from its abscissa to the right: decile d's bars fill [10d + 1, 10d + 9]
+        xs = [10.0 * d + 1.0 + self._methods.index(method) * width for d, v in enumerate(values) if v is not None]
         ys = [float(v) for v in values if v is not None]
         if not ys:
             return
