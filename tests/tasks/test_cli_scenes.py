@@ -141,7 +141,7 @@ def test_interrupted_cli_run_resumes_identically(full_run, shared_generator, tmp
     monkeypatch.setattr(gen, "generate", interrupted)
     out = tmp_path / "part"
     assert main(["scenes", "--out", str(out), *TINY, "--depth-noise", "--no-progress"]) == 130
-    assert "rerun to resume" in capsys.readouterr().err
+    assert "rerun the same command to resume" in capsys.readouterr().err
     from sim_scenes.bop import BopDataset
 
     assert BopDataset(out).image_ids(1) == [0]

@@ -50,6 +50,8 @@ def test_network_overfits_one_fixed_batch(world):
     """The whole network, descriptors included, driven by the real loss: on one batch the coarse
     loss must fall far below its no-information level and the matches must become right."""
     torch.manual_seed(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the same arithmetic under pytest-xdist as alone
     cfg = tiny_config()
     tc = TrainConfig(lr=3e-3, warmup_steps=0, data=DataConfig(batch_size=2, n_template_pairs=2))
     batch = make_batch(world, 0, 5, cfg, tc.data, AugmentConfig.preset("none"))
@@ -59,9 +61,12 @@ def test_network_overfits_one_fixed_batch(world):
     before = evaluate(net, vset, cfg, tc.loss)
     first = train_step(net, opt, batch, cfg, tc, torch.device("cpu")).scalars()["loss_coarse"]
     scalars: dict[str, float] = {}
-    for _ in range(60):
-        scalars = train_step(net, opt, batch, cfg, tc, torch.device("cpu")).scalars()
-    after = evaluate(net, vset, cfg, tc.loss)
+    try:
+        for _ in range(100):
+            scalars = train_step(net, opt, batch, cfg, tc, torch.device("cpu")).scalars()
+        after = evaluate(net, vset, cfg, tc.loss)
+    finally:
+        torch.set_num_threads(threads)
     levels = 3 * no_information_loss(cfg.matcher.coarse_points, cfg.matcher.coarse_points)
     assert scalars["loss_coarse"] < 0.5 * first and scalars["loss_coarse"] < 0.6 * levels
     assert scalars["fg_match_acc_coarse"] > 0.5  # the memorised batch's matches are right
