@@ -294,7 +294,7 @@ def plot_curves(csv_path: str | Path, png_path: str | Path, title: str = "") -> 
         ax3.axhline(1.0, color="grey", lw=0.5)
         ax3.set_xlabel("step")
         ax3.set_ylabel("validation (last block; loss / no-information level)")
-        ax3.set_ylim(0, 1.1)
+        ax3.set_ylim(0, 1.7)  # an untrained network's loss sits near 1.6x the no-information level
         ax3.legend(fontsize=7)
         ax3.grid(alpha=0.3)
     if title:
