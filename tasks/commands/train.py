@@ -91,6 +91,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--ship-name", metavar="NAME", help="ship as waldo/weights/NAME.pt instead of <preset>.pt (e.g. an ablation network)"
     )
     parser.add_argument(
+        "--match-loss", type=float, default=0.0, metavar="W",
+        help="weight of the token-free matching term of the loss (default 0: the paper's loss alone)",
+    )
+    parser.add_argument(
         "--validate-every", type=int, default=250, metavar="K",
         help="steps between learning diagnostics on the fixed seen/unseen validation sets (default 250; 0 = only at the end)",
     )
@@ -280,6 +284,7 @@ def _run(args: argparse.Namespace) -> int:
     from waldo.errors import ConfigError
     from waldo.train.data import DataConfig
     from waldo.train.loop import TrainConfig, train
+    from waldo.train.loss import LossConfig
 
     if args.steps < 1 and not args.resume:
         # a 0-step run would write an untrained final.pt that looks like a result
@@ -309,6 +314,7 @@ def _run(args: argparse.Namespace) -> int:
         torch_threads=args.threads,
         data=DataConfig(batch_size=args.batch, n_template_pairs=args.template_pairs, frames_reuse=args.frames_reuse),
         augment=AugmentConfig.preset(args.augment or args.preset),
+        loss=LossConfig(match_weight=args.match_loss),
     )
     cache = args.cache_dir or _default_cache_dir()
     objects = tuple(n.strip() for n in args.objects.split(",") if n.strip()) if args.objects else None

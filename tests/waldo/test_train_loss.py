@@ -159,3 +159,25 @@ def test_config_errors():
     with pytest.raises(ConfigError, match="no blocks"):
         obs, model, R, t = _known_overlap()
         multi_block_loss([], obs, model, R, t, LossConfig())
+
+
+def test_token_free_match_term_rewards_matching_where_the_base_rate_cannot():
+    """At the token plateau (half the mass on the token, the rest spread evenly) the paper's loss
+    cannot tell a right match from a wrong one; the match term can, and weight 0 changes nothing."""
+    from waldo.train.loss import matching_loss
+
+    B, N = 1, 6
+    obs_labels = torch.tensor([[[1, 2, 3, 0, 0, 0]]])  # rows 0-2 match model points 0-2
+    model_labels = torch.tensor([[[1, 2, 3, 0, 0, 0]]])
+    plateau = torch.zeros(B, N + 1, N + 1)
+    plateau[:, 1:, 0] = math.log(N)  # p(token) = 1/2 for every row
+    plateau[:, 0, 1:] = math.log(N)
+    right = plateau.clone()
+    for i in range(3):
+        right[0, 1 + i, 1 + i] += 2.0  # the true match stands out among the model points
+    base = matching_loss(plateau, obs_labels, model_labels)[0]
+    assert torch.equal(base, matching_loss(plateau, obs_labels, model_labels, match_weight=0.0)[0])
+    with_term = matching_loss(plateau, obs_labels, model_labels, match_weight=1.0)[0]
+    with_term_right = matching_loss(right, obs_labels, model_labels, match_weight=1.0)[0]
+    assert with_term > base  # the term adds -log(1/N) per side at the plateau
+    assert with_term_right < with_term - 0.5

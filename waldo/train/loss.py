@@ -56,12 +56,16 @@ class LossConfig:
     symmetry_aware: bool = True
     coarse_weight: float = 1.0
     dense_weight: float = 1.0
+    # Weight of a token-free matching term: each foreground row's (column's) cross-entropy over the
+    # model points (observed points) alone. The base rate cannot satisfy it, so matching is
+    # rewarded from the first step (the token plateau, README). 0 = the paper's loss only.
+    match_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.threshold > 0 or not math.isfinite(self.threshold):
             raise ConfigError(f"LossConfig.threshold={self.threshold}; pass a positive distance in radius units")
-        if self.coarse_weight < 0 or self.dense_weight < 0:
-            raise ConfigError("LossConfig block weights must be >= 0")
+        if self.coarse_weight < 0 or self.dense_weight < 0 or self.match_weight < 0:
+            raise ConfigError("LossConfig block and match weights must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -225,11 +229,28 @@ def _balanced_ce(log_probs: torch.Tensor, labels: torch.Tensor, balance: bool) -
     return torch.where(both, 0.5 * (fg_term + bg_term), torch.where(n_fg > 0, fg_term, bg_term))
 
 
+def _token_free_ce(logits: torch.Tensor, obs_labels: torch.Tensor, model_labels: torch.Tensor) -> torch.Tensor:
+    """(B, S) mean CE of the foreground rows over model columns only, plus that of the visible
+    columns over observed rows only (the token row and column left out)."""
+    core = logits[:, 1:, 1:]
+    row_lp = F.log_softmax(core, dim=2)  # (B, No, Nm)
+    col_lp = F.log_softmax(core, dim=1).transpose(1, 2)  # (B, Nm, No)
+
+    def side(lp: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        fg = (labels > 0).to(lp.dtype)  # (B, S, N)
+        idx = (labels - 1).clamp_min(0)
+        nll = -torch.gather(lp, 2, idx.transpose(1, 2)).transpose(1, 2)  # (B, S, N)
+        return (nll * fg).sum(dim=2) / fg.sum(dim=2).clamp_min(1.0)
+
+    return side(row_lp, obs_labels) + side(col_lp, model_labels)
+
+
 def matching_loss(
     logits: torch.Tensor,
     obs_labels: torch.Tensor,
     model_labels: torch.Tensor,
     balance: bool = True,
+    match_weight: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Bidirectional CE (Eq. 5) of one assignment, per sample, minimised over symmetry variants.
 
@@ -247,6 +268,8 @@ def matching_loss(
     row_lp = F.log_softmax(logits[:, 1:, :], dim=2)  # each observed point vs all model columns + token
     col_lp = F.log_softmax(logits[:, :, 1:], dim=1).transpose(1, 2)  # each model point vs all rows + token
     per_variant = _balanced_ce(row_lp, obs_labels, balance) + _balanced_ce(col_lp, model_labels, balance)
+    if match_weight > 0:
+        per_variant = per_variant + match_weight * _token_free_ce(logits, obs_labels, model_labels)
     loss, variant = per_variant.min(dim=1)
     return loss, variant
 
@@ -304,7 +327,7 @@ def multi_block_loss(
             ol, ml, oim = correspondence_labels(o, m, R_cam_obj, t_cam_obj, cfg.threshold, sym)
             label_cache[key] = (ol, ml, oim, m)
         ol, ml, oim, m = label_cache[key]
-        loss_b, variant = matching_loss(block.logits, ol, ml, cfg.balance)
+        loss_b, variant = matching_loss(block.logits, ol, ml, cfg.balance, cfg.match_weight)
         weight = cfg.coarse_weight if block.stage == "coarse" else cfg.dense_weight
         loss = loss_b.mean()
         total = total + weight * loss
