@@ -491,12 +491,11 @@ def train(
                     save(step + 1)
     elif not ckpt_path.exists():
         save(0)
-    steps_done_now = int(rows[-1][0]) + 1 if rows else 0
-    if val_sets and not validated(steps_done_now):
-        validate(steps_done_now)
-        save(steps_done_now)
-    final = _final_losses(rows)
     steps_done = int(rows[-1][0]) + 1 if rows else 0
+    if val_sets and not validated(steps_done):  # e.g. a resume that only finalises a run
+        validate(steps_done)
+        save(steps_done)
+    final = _final_losses(rows)
     busy_s = sum(r[CURVE_COLUMNS.index("step_s")] + r[CURVE_COLUMNS.index("data_wait_s")] for r in rows)
     record = {
         "preset": cfg.preset,

@@ -22,6 +22,7 @@ chosen for a target precision.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -54,7 +55,6 @@ class ValidationSet:
     init_R: np.ndarray  # (N, 3, 3)
     init_t: np.ndarray  # (N, 3)
     symmetries: np.ndarray  # (N, S, 4, 4)
-    visib_fract: np.ndarray  # (N,)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -66,16 +66,15 @@ def build_validation_set(
     """``size`` samples of ``world`` without augmentation, a pure function of (world, seed)."""
     if size < 1:
         raise ConfigError(f"validation set {name!r}: size must be >= 1, got {size}")
-    cfg = DataConfig(**{**data_cfg.__dict__, "batch_size": chunk, "frames_reuse": 1})
+    cfg = dataclasses.replace(data_cfg, batch_size=chunk, frames_reuse=1)
     aug = AugmentConfig.preset("none")
-    samples, init_R, init_t, syms, vis = [], [], [], [], []
+    samples, init_R, init_t, syms = [], [], [], []
     for step in range(math.ceil(size / chunk)):
         b = make_batch(world, step, seed, waldo_cfg, cfg, aug)
         samples += list(b.samples)
         init_R.append(b.init_R)
         init_t.append(b.init_t)
-        syms += [s for s in b.symmetries]
-        vis.append(b.visib_fract)
+        syms += list(b.symmetries)
     S = max(len(s) for s in syms)
     sym = np.tile(np.eye(4, dtype=np.float32), (len(syms), S, 1, 1))
     for i, s in enumerate(syms):
@@ -86,7 +85,6 @@ def build_validation_set(
         init_R=np.concatenate(init_R)[:size],
         init_t=np.concatenate(init_t)[:size],
         symmetries=sym[:size],
-        visib_fract=np.concatenate(vis)[:size],
     )
 
 
@@ -96,12 +94,12 @@ def no_information_loss(n_obs: int, n_model: int) -> float:
 
 
 def _per_sample_metrics(
-    logits: torch.Tensor, obs: torch.Tensor, model: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
-    sym: torch.Tensor | None, loss_cfg: LossConfig,
+    logits: torch.Tensor, model: torch.Tensor, obs_labels: torch.Tensor, model_labels: torch.Tensor,
+    obs_in_model: torch.Tensor, balance: bool,
 ) -> dict[str, torch.Tensor]:
-    """(B,) per-sample loss, corr_acc (NaN without foreground) and bal_acc of one block."""
-    obs_labels, model_labels, obs_in_model = correspondence_labels(obs, model, R, t, loss_cfg.threshold, sym)
-    loss, _ = matching_loss(logits, obs_labels, model_labels, loss_cfg.balance)
+    """(B,) per-sample loss, corr_acc (NaN without foreground) and bal_acc of one block, given the
+    labels of its point sets (``correspondence_labels``, shared by the blocks of a stage)."""
+    loss, _ = matching_loss(logits, obs_labels, model_labels, balance)
     pred = logits[:, 1:, :].argmax(dim=2)  # (B, No) in [0, Nm]; 0 = token
     # the arg-max *model point* (token excluded): the matching quality, apart from the token decision
     # that bal_acc measures (at the token plateau every row's overall arg-max is the token)
@@ -167,8 +165,9 @@ def evaluate(
                 # coarse: pose-free, so symmetry-aware; dense starts from the GT pose (+ noise)
                 s = sym if (stage == "coarse" and loss_cfg.symmetry_aware) else None
                 sizes[stage] = (oi.shape[1], mi.shape[1])
+                labels = correspondence_labels(obs, model, R, t, loss_cfg.threshold, s)  # the stage's blocks share points
                 for b, logits in enumerate(logits_list, start=1):
-                    for k, v in _per_sample_metrics(logits.float(), obs, model, R, t, s, loss_cfg).items():
+                    for k, v in _per_sample_metrics(logits.float(), model, *labels, loss_cfg.balance).items():
                         per.setdefault(f"{stage}_b{b}_{k}", []).append(v.cpu().numpy())
     finally:
         net.train(was_training)
