@@ -22,14 +22,16 @@ points array's identity), and inference and training index that one array.
 
 from __future__ import annotations
 
+import contextlib
 from collections import OrderedDict
+from collections.abc import Iterator
 
 import numpy as np
 
 from waldo.errors import ObservationError
 from waldo.types import ObjectModel
 
-__all__ = ["FPFH_BINS", "descriptor_dim", "fpfh_descriptors", "model_descriptors"]
+__all__ = ["FPFH_BINS", "descriptor_dim", "fpfh_descriptors", "model_descriptors", "open3d_threads"]
 
 FPFH_BINS = 33
 #: Voxel size of the cloud the histograms are computed on (normalised units: 1 = object radius).
@@ -37,6 +39,22 @@ VOXEL = 0.06
 
 _MODEL_CACHE: OrderedDict[int, tuple[np.ndarray, tuple[float, ...], np.ndarray]] = OrderedDict()
 _MODEL_CACHE_SIZE = 128
+
+
+@contextlib.contextmanager
+def open3d_threads(n: int | None) -> Iterator[None]:
+    """Run the block with Open3D limited to ``n`` threads (None: unchanged), restoring the previous
+    limit after: data workers, the trainer and sweep workers share the cores."""
+    import open3d as o3d
+
+    previous = o3d.utility.get_max_threads()
+    if n is not None:
+        o3d.utility.set_max_threads(n)
+    try:
+        yield
+    finally:
+        if n is not None:
+            o3d.utility.set_max_threads(previous)
 
 
 def descriptor_dim(radii: tuple[float, ...]) -> int:
@@ -52,8 +70,7 @@ def fpfh_descriptors(
     ``points`` in normalised units (``radii`` and ``voxel`` in the same units). The histograms are
     computed on a ``voxel``-grid downsampling of the cloud (a few hundred points: cheap, and the
     same sampling density on the observed and the model side) and each point takes the
-    descriptor of its nearest voxel point. Open3D runs single-threaded so several data workers
-    and the trainer do not oversubscribe the cores.
+    descriptor of its nearest voxel point. Open3D runs single-threaded (``open3d_threads``).
     """
     import open3d as o3d  # heavy import, only where descriptors are used
 
@@ -73,18 +90,12 @@ def fpfh_descriptors(
     if voxel > 0:
         cloud = cloud.voxel_down_sample(float(voxel))
         cloud.normalize_normals()
-    previous = o3d.utility.get_max_threads() if hasattr(o3d.utility, "get_max_threads") else None
-    if previous is not None:
-        o3d.utility.set_max_threads(1)
-    try:
-        feats = []
+    feats = []
+    with open3d_threads(1):
         for r in radii:
             f = o3d.pipelines.registration.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamRadius(radius=float(r)))
             # (N, 33): Open3D's three 11-bin angle histograms, each summing to 200 (own + neighbours' SPFH)
             feats.append(np.asarray(f.data, dtype=np.float32).T)
-    finally:
-        if previous is not None:
-            o3d.utility.set_max_threads(previous)
     desc = np.sqrt(np.clip(np.concatenate(feats, axis=1), 0.0, None) / 100.0).astype(np.float32)
     if voxel > 0:
         _, nearest = cKDTree(np.asarray(cloud.points)).query(pts, k=1)

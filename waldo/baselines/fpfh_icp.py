@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from waldo.descriptors import open3d_threads
 from waldo.errors import ModelError, ObservationError
 from waldo.observation import process_observation
 from waldo.types import NoEstimate, ObjectModel, Observation, PoseEstimate
@@ -201,16 +202,10 @@ class FpfhIcpEstimator:
 
     def estimate(self, observation: Observation, model: ObjectModel) -> list[PoseEstimate] | NoEstimate:
         """Ranked poses (model -> OpenCV camera, mm), best first, or NoEstimate with the reason."""
-        previous_threads = o3d.utility.get_max_threads()
-        if self.settings.single_thread:
-            o3d.utility.set_max_threads(1)
-        try:
-            # Open3D warns on stdout (e.g. its mutual-filter fallback) on many calls; keep errors only.
-            with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-                return self._estimate(observation, model)
-        finally:
-            if self.settings.single_thread:
-                o3d.utility.set_max_threads(previous_threads)
+        # Open3D warns on stdout (e.g. its mutual-filter fallback) on many calls; keep errors only.
+        threads = 1 if self.settings.single_thread else None
+        with open3d_threads(threads), o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            return self._estimate(observation, model)
 
     def _estimate(self, observation: Observation, model: ObjectModel) -> list[PoseEstimate] | NoEstimate:
         s = self.settings
