@@ -143,7 +143,6 @@ class SimTrainingWorld:
         default = ObjectLibrary.default()
         if split not in ("train", "test"):
             raise ValueError(f"split={split!r}; expected 'train' or 'test'")
-        self.split = split
         if split == "test":  # the unseen-object validation world: never trained on, only evaluated
             objects = None
             n_procedural = 0
@@ -168,7 +167,7 @@ class SimTrainingWorld:
         if leaked:  # defensive: the evaluation set must never be trained on
             from sim_scenes.errors import SimScenesError
 
-            raise SimScenesError(f"test-split objects {leaked} ended up in the training world")
+            raise SimScenesError(f"objects {leaked} from another split ended up in the split={split!r} world")
         self._generator = SceneGenerator(self.library)
         self._base = SceneConfig(width=width, height=height, target_split=split)
         self._renderer = MeshRenderer(max_cached_meshes=4)
