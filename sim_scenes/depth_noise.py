@@ -14,7 +14,7 @@ the random stream of whoever shares the generator.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 import cv2
@@ -90,6 +90,29 @@ class DepthNoiseModel:
         out = asdict(self)
         out["hole_radius_px"] = list(self.hole_radius_px)
         return out
+
+    def at_level(self, level: float) -> DepthNoiseModel:
+        """This model with its noise scaled linearly by ``level`` (the sweeps' ``--depth-noise``).
+
+        Level 0 is exact depth (``enabled=False``); level 1 is this model, switched on. Other
+        levels multiply the axial noise (``sigma_base_m``, ``sigma_quad_per_m``), the dropout
+        probabilities (``edge_dropout_prob``, ``pixel_dropout_prob``, clipped at 1) and the mean
+        number of holes (``holes_per_image``) by ``level``; the geometry of the model (noise
+        minimum ``sigma_offset_m``, edge test, hole sizes, working range) stays as it is.
+        """
+        if not (math.isfinite(level) and level >= 0):
+            raise DepthNoiseError(f"depth-noise level {level!r}: expected a finite value >= 0 (0 = exact depth, 1 = the default sensor)")
+        if level == 0:
+            return replace(self, enabled=False)
+        return replace(
+            self,
+            enabled=True,
+            sigma_base_m=self.sigma_base_m * level,
+            sigma_quad_per_m=self.sigma_quad_per_m * level,
+            edge_dropout_prob=min(1.0, self.edge_dropout_prob * level),
+            pixel_dropout_prob=min(1.0, self.pixel_dropout_prob * level),
+            holes_per_image=self.holes_per_image * level,
+        )
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DepthNoiseModel:

@@ -8,7 +8,15 @@ The summary layout (written by the sweep, read here)::
                                  "per_decile": [ {count, success_rate} | None ] * 10},
                         "latency_s": {"median": float, "p90": float}}},
      "oracle_pick": {"success_rate": float | None, "per_decile": [...]},
+     "base_factors": {factor: level}, "levels": {factor: [levels]},
+     "factors": {FACTOR: {"levels": [...], "base_level": x,
+                          "methods": {NAME: {"per_level": [{level, n_instances, uar, ar, pick_success}],
+                                             "decile_ar": [[AR | None] * 10 per level],
+                                             "paired_vs_base": [{level, diff, ci95, n_pairs, pick?}]}}}},
      "config": {...}}
+
+``methods`` is the sweep's base cell (every factor at its base level); ``factors`` holds one
+entry per factor swept at more than one level (the other factors at their base levels).
 """
 
 from __future__ import annotations
@@ -22,13 +30,55 @@ import matplotlib
 matplotlib.use("Agg")  # headless; must precede pyplot
 import matplotlib.pyplot as plt  # noqa: E402
 
-__all__ = ["DECILE_LABELS", "markdown_report", "write_plots"]
+__all__ = ["DECILE_LABELS", "factor_report", "markdown_report", "write_plots"]
 
 DECILE_LABELS = [f"{10 * d}-{10 * (d + 1)}%" for d in range(10)]
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
     return "–" if value is None else f"{value:.{digits}f}"
+
+
+def _signed(d: dict[str, Any] | None) -> str:
+    if not d or d.get("diff") is None:
+        return "–"
+    lo, hi = d["ci95"]
+    return f"{d['diff']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+
+
+FACTOR_TITLES = {
+    "depth_noise": "depth noise (0 = exact, 1 = default sensor model)",
+    "mask_noise": "mask noise (corruption severity; 0 = ground-truth mask)",
+    "distractors": "clutter (distractor objects per scene)",
+}
+
+
+def factor_report(summary: dict[str, Any]) -> str:
+    """Per factor: UAR and pick success at each level, and the paired differences against the
+    base level with their bootstrap 95 % intervals, as markdown ("" without factors)."""
+    lines: list[str] = []
+    base = summary.get("base_factors", {})
+    for factor, fs in summary.get("factors", {}).items():
+        levels = fs["levels"]
+        others = ", ".join(f"{k} {v:g}" for k, v in base.items() if k != factor)
+        lines += ["", f"## By {FACTOR_TITLES.get(factor, factor)}", "",
+                  f"Other factors at their base levels ({others}). Differences are paired (the same instances at both "
+                  f"levels), per requested decile averaged like UAR, against level {fs['base_level']:g}; "
+                  "[95 % bootstrap interval].", ""]
+        head = " / ".join(f"{lv:g}" for lv in levels)
+        lines += [f"| method | UAR at {factor} = {head} | pick at {head} |",
+                  "|---|" + "---|" * 2]
+        for name, fm in fs["methods"].items():
+            uars = " / ".join(_fmt(lv["uar"]) for lv in fm["per_level"])
+            picks = " / ".join(_fmt(lv["pick_success"], 2) for lv in fm["per_level"])
+            lines.append(f"| {name} | {uars} | {picks} |")
+        lines += ["", f"| method | {factor} | ΔUAR vs {fs['base_level']:g} [95 % CI] | Δpick [95 % CI] | pairs |", "|---|---|---|---|---|"]
+        for name, fm in fs["methods"].items():
+            for d in fm["paired_vs_base"]:
+                if d["level"] == fs["base_level"]:
+                    continue
+                lines.append(f"| {name} | {d['level']:g} | {_signed(d)} | {_signed(d.get('pick'))} | {d['n_pairs']} |")
+    return "\n".join(lines) + ("\n" if lines else "")
 
 
 def markdown_report(summary: dict[str, Any]) -> str:
@@ -58,7 +108,15 @@ def markdown_report(summary: dict[str, Any]) -> str:
         for name, p in rows:
             cells = [_fmt(None if d is None else d.get("success_rate"), 2) for d in p.get("per_decile", [None] * 10)]
             lines.append(f"| {name} | {_fmt(p.get('success_rate'), 2)} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    if (summary.get("config") or {}).get("natural"):
+        lines += ["", "## Natural visibility: AR against UAR", "",
+                  "Scenes without occlusion control: visibility falls as the clutter makes it. AR pools the instances, "
+                  "so the common well-visible ones dominate it; UAR weights every decile alike.", "",
+                  "| method | AR | UAR | AR - UAR |", "|---|---|---|---|"]
+        for name, m in methods.items():
+            gap = None if m.get("ar") is None or m.get("uar") is None else m["ar"] - m["uar"]
+            lines.append(f"| {name} | {_fmt(m.get('ar'))} | {_fmt(m.get('uar'))} | {_fmt(gap)} |")
+    return "\n".join(lines) + "\n" + factor_report(summary)
 
 
 def _decile_plot(curves: dict[str, list[float | None]], ylabel: str, ylim: tuple[float, float], title: str,
@@ -117,4 +175,61 @@ def write_plots(summary: dict[str, Any], out_dir: str | os.PathLike[str]) -> lis
         written.append(out / "ar_vs_uar.png")
         fig.savefig(written[-1], dpi=110)
         plt.close(fig)
+    for factor, fs in summary.get("factors", {}).items():
+        written += _factor_plots(factor, fs, out)
     return written
+
+
+def _factor_plots(factor: str, fs: dict[str, Any], out: Path) -> list[Path]:
+    """``uar_by_<factor>.png`` (UAR per level per method, with the paired intervals) and
+    ``heatmap_<factor>.png`` (AR per achieved decile x level, one panel per method)."""
+    import numpy as np
+
+    levels = fs["levels"]
+    names = list(fs["methods"])
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for name in names:
+        fm = fs["methods"][name]
+        ys = [lv["uar"] for lv in fm["per_level"]]
+        base_uar = next((lv["uar"] for lv in fm["per_level"] if lv["level"] == fs["base_level"]), None)
+        pts = [(x, y, d) for x, y, d in zip(levels, ys, fm["paired_vs_base"], strict=True) if y is not None]
+        if not pts:
+            continue
+        err = None
+        if base_uar is not None:
+            lo = [max(0.0, y - (base_uar + d["ci95"][0])) if d.get("diff") is not None else 0.0 for _, y, d in pts]
+            hi = [max(0.0, (base_uar + d["ci95"][1]) - y) if d.get("diff") is not None else 0.0 for _, y, d in pts]
+            err = [lo, hi]
+        ax.errorbar([p[0] for p in pts], [p[1] for p in pts], yerr=err, marker="o", capsize=3, label=name)
+    ax.set_xlabel(FACTOR_TITLES.get(factor, factor))
+    ax.set_ylabel("UAR")
+    ax.set_ylim(0, 1)
+    ax.set_xticks(levels)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    ax.set_title(f"UAR by {factor} (bars: paired 95 % interval vs level {fs['base_level']:g})")
+    fig.tight_layout()
+    paths = [out / f"uar_by_{factor}.png"]
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names) + 1, 3.6), squeeze=False)
+    image = None
+    for ax, name in zip(axes[0], names, strict=True):
+        grid = np.array([[np.nan if v is None else v for v in row] for row in fs["methods"][name]["decile_ar"]], dtype=float)
+        image = ax.imshow(grid.T, origin="lower", aspect="auto", vmin=0, vmax=1, cmap="viridis")
+        ax.set_xticks(range(len(levels)), [f"{lv:g}" for lv in levels])
+        ax.set_yticks(range(10), DECILE_LABELS, fontsize=7)
+        ax.set_xlabel(factor)
+        ax.set_title(name)
+        for (i, j), v in np.ndenumerate(grid):
+            if np.isfinite(v):
+                ax.text(i, j, f"{v:.2f}", ha="center", va="center", fontsize=6, color="w" if v < 0.6 else "k")
+    axes[0][0].set_ylabel("achieved visibility decile")
+    if image is not None:
+        fig.colorbar(image, ax=axes[0].tolist(), label="AR")
+    fig.suptitle(f"AR per decile x {factor} level")
+    paths.append(out / f"heatmap_{factor}.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths

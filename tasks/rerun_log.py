@@ -63,7 +63,9 @@ class InstanceLog:
     ``instance_index`` is the scene's place in the plan (the ``instance`` time). The scene
     fields (rgb ... ``visib_fract``) are read from the first item of a scene. ``metrics``:
     e.g. ``correctness``, ``mssd_mm``, ``mspd_px``, ``vsd`` (shown in the label); ``pick``:
-    the sweep's pick record (``success``, ``reason``, ...).
+    the sweep's pick record (``success``, ``reason``, ...). ``factors``: the sweep cell's factor
+    values (``distractors``, ``depth_noise``, ``mask_noise``), shown in the label and plotted
+    under ``metrics/factors``; ``depth_m`` is then the depth the estimator saw.
     """
 
     instance_index: int
@@ -92,6 +94,7 @@ class InstanceLog:
     reason: str = ""
     metrics: Mapping[str, float | None] = field(default_factory=dict)
     pick: Mapping[str, Any] | None = None
+    factors: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -248,6 +251,9 @@ class SweepRecorder:
         active[gt_entity] = (R_gt, t_gt)
         if scene.visib_fract is not None:
             self._scalar(f"{bp.METRICS}/visibility", float(scene.visib_fract), (90, 90, 90), "visibility", points=False)
+        for name, value in scene.factors.items():
+            if value is not None:
+                self._scalar(f"{bp.METRICS}/factors/{name}", float(value), (140, 90, 40), name, points=True)
 
         for item in items:
             method = item.method
@@ -375,7 +381,9 @@ class SweepRecorder:
     def _label(self, items: Sequence[InstanceLog]) -> str:
         scene = items[0]
         title = " · ".join(x for x in (scene.instance_id, scene.model_name) if x) or f"instance {scene.instance_index}"
-        lines = [f"### {title}", "", f"visibility **{_fmt(scene.visib_fract)}** · instance step {scene.instance_index}", "",
+        factors = " · ".join(f"{k} **{v:g}**" for k, v in scene.factors.items() if v is not None)
+        lines = [f"### {title}", "", f"visibility **{_fmt(scene.visib_fract)}** · instance step {scene.instance_index}"
+                 + (f" · {factors}" if factors else ""), "",
                  "| method | status | correctness | MSSD mm | MSPD px | VSD | pick |", "|---|---|---|---|---|---|---|"]
         notes = []
         for it in items:

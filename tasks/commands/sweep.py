@@ -18,7 +18,11 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--config", help="YAML/JSON file with any of the options below (command-line flags win)")
     p.add_argument("--methods", help="comma-separated: waldo, sam6d, vit-ransac, fpfh-icp, or package.module:Class")
-    p.add_argument("--deciles", help="'all' or comma-separated decile indices 0..9 (0 = 0-10%% visible)")
+    p.add_argument(
+        "--deciles",
+        help="'all', comma-separated decile indices 0..9 (0 = 0-10%% visible), or 'natural': 10 x --per-decile "
+        "clutter scenes without occlusion control (AR beside UAR)",
+    )
     p.add_argument("--per-decile", type=int, help="instances per decile")
     p.add_argument("--seed", type=int)
     p.add_argument("--pick", action=argparse.BooleanOptionalAction, default=None, help="execute grasps (and the oracle)")
@@ -26,7 +30,19 @@ def register(subparsers: Any) -> None:
     p.add_argument("--grasp-planner", help="package.module:function replacing tasks.grasping.grasp_from_pose")
     p.add_argument("--weights", action="append", default=None, metavar="METHOD=PATH", help="checkpoint for a method (repeatable)")
     p.add_argument("--objects", help="comma-separated target objects (default: the unseen test split)")
-    p.add_argument("--distractors", type=int)
+    p.add_argument("--distractors", metavar="K[,K...]", help="clutter objects per scene; levels, e.g. 0,3,6 (default 3)")
+    p.add_argument(
+        "--depth-noise", metavar="L[,L...]",
+        help="depth-noise levels, e.g. 0,0.5,1: 0 exact depth, 1 the default sensor model, linear in between (default 0)",
+    )
+    p.add_argument(
+        "--mask-noise", metavar="S[,S...]",
+        help="mask corruption severities in [0, 1], e.g. 0,0.5: 0 the ground-truth visible mask (default 0)",
+    )
+    p.add_argument(
+        "--mesh", action="append", default=None, metavar="PATH[:UNIT]",
+        help="add a custom OBJ/STL/PLY mesh to the target pool (unit mm|cm|m, default mm); repeatable; --objects can name it",
+    )
     p.add_argument("--width", type=int)
     p.add_argument("--height", type=int)
     p.add_argument("--workers", type=int, help="processes (default 2)")
@@ -36,7 +52,6 @@ def register(subparsers: Any) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from tasks.errors import TasksError
     from tasks.sweep import SweepConfig, load_sweep_config, run_sweep
 
     options: dict[str, Any] = load_sweep_config(args.config) if args.config else {}
@@ -50,28 +65,34 @@ def _run(args: argparse.Namespace) -> int:
         "grasp_planner": args.grasp_planner,
         "objects": args.objects,
         "distractors": args.distractors,
+        "depth_noise": args.depth_noise,
+        "mask_noise": args.mask_noise,
         "width": args.width,
         "height": args.height,
         "workers": args.workers,
     }
     options.update({k: v for k, v in flags.items() if v is not None})
+    if args.mesh:
+        options["meshes"] = [*list(options.get("meshes") or []), *args.mesh]
     if args.weights:
         from tasks.methods import parse_weights
 
         options["weights"] = {**dict(options.get("weights") or {}), **parse_weights(args.weights)}
-    if options.get("deciles") not in (None, "all") and isinstance(options["deciles"], str):
-        try:
-            options["deciles"] = [int(d) for d in options["deciles"].split(",")]
-        except ValueError as exc:
-            raise TasksError(f"--deciles {options['deciles']!r}: expected 'all' or integers 0..9 separated by commas") from exc
     config = SweepConfig.from_dict(options)
     summary = run_sweep(config, args.out, progress=not args.no_progress)
     from pathlib import Path
 
     out = Path(args.out)
     print()
+    base = ", ".join(f"{k} {v:g}" for k, v in summary.get("base_factors", {}).items())
     for name, m in summary["methods"].items():
-        print(f"{name:>12}: UAR {m['uar']:.3f}  AR {m['ar']:.3f}  ({m['n_instances']} instances)")
+        print(f"{name:>12}: UAR {m['uar']:.3f}  AR {m['ar']:.3f}  ({m['n_instances']} instances; {base})")
+    for factor, fs in summary.get("factors", {}).items():
+        for name, fm in fs["methods"].items():
+            cells = "  ".join(
+                f"{lv['level']:g}: {'-' if lv['uar'] is None else format(lv['uar'], '.3f')}" for lv in fm["per_level"]
+            )
+            print(f"{name:>12}: UAR by {factor}  {cells}")
     if summary.get("oracle_pick"):
         print(f"{'oracle pick':>12}: {summary['oracle_pick']['success_rate']:.2f}")
     print(f"\nrecords:  {out / 'records.jsonl'}\nsummary:  {out / 'summary.json'}\ntables:   {out / 'results.md'}")

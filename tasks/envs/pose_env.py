@@ -85,8 +85,12 @@ class OccludedSceneEnv(gym.Env):
     Reset options (each overrides the constructor default for one episode):
     ``visibility`` (lo, hi) band of the target's visible fraction (None, the default: no
     occlusion control, only natural clutter); ``object`` the target's name
-    or id (default: drawn from ``objects``); ``distractors`` number of other objects; any other
-    ``sim_scenes.scene.SceneConfig`` field by name (``scene`` holds a dict of them too).
+    or id (default: drawn from ``objects``); ``distractors`` number of other objects;
+    ``depth_noise`` (level >= 0: 0 exact depth, the default; 1 the default sensor model) and
+    ``mask_noise`` (corruption severity in [0, 1] of the observed mask; 0, the default, is the
+    ground-truth visible mask), applied as ``tasks.sensor.apply_sensor`` does for a sweep's cell
+    (noise streams seeded by the scene seed); any other ``sim_scenes.scene.SceneConfig`` field by
+    name (``scene`` holds a dict of them too).
 
     ``info`` after reset (privileged ground truth, never needed to act): ``R_cam_obj``,
     ``t_cam_obj_mm``, ``visib_fract`` (achieved), ``mask_full`` (amodal, bool), ``obj_name``,
@@ -138,6 +142,9 @@ class OccludedSceneEnv(gym.Env):
             }
         )
         self._generator: Any = None
+        self._sensor: Any = None
+        self._scene_seed = 0
+        self._info: dict[str, Any] = {}
         self.frame: Any = None
         self._obs: dict[str, Any] | None = None
         self._done = True
@@ -167,14 +174,29 @@ class OccludedSceneEnv(gym.Env):
     ) -> tuple[dict[str, Any], dict[str, Any]]:
         super().reset(seed=seed)
         options = dict(options or {})
+        from tasks.sensor import SensorFactors
+
+        self._sensor = SensorFactors(float(options.pop("depth_noise", 0.0)), float(options.pop("mask_noise", 0.0)))
         config = self._scene_config(self.np_random, options)
+        self._scene_seed = int(config.seed)
         self.frame = self._generator.generate(config)
         if self.frame.target_index is None:
             raise TasksError("the scene generator returned a frame without a target; report this as a bug")
         self._initialize_episode(self.np_random, options)
         self._obs = self._observation()
         self._done = False
-        return self._obs, self._reset_info(config)
+        self._info = self._reset_info(config)
+        return self._obs, self._info
+
+    def restart_episode(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """The current scene again, for another action: the episode state (the pick env's physics)
+        is rebuilt from the same frame without generating or rendering a new scene. Returns the
+        observation and info of the episode (the same as its reset's)."""
+        if self.frame is None:
+            raise TasksError("call reset() before restart_episode()")
+        self._initialize_episode(self.np_random, {})
+        self._done = False
+        return {k: (v if k == "obj_id" else np.copy(v)) for k, v in self._obs.items()}, dict(self._info)
 
     def step(self, action: Any) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
         if self._obs is None:
@@ -238,13 +260,16 @@ class OccludedSceneEnv(gym.Env):
         return SceneConfig(**fields)
 
     def _observation(self) -> dict[str, Any]:
+        from tasks.sensor import apply_sensor
+
         frame = self.frame
         target = frame.target
+        depth_m, mask = apply_sensor(frame.depth_m, target.mask_visib, self._sensor, self._scene_seed)
         return {
             "rgb": np.ascontiguousarray(frame.rgb, dtype=np.uint8),
-            "depth": np.ascontiguousarray(frame.depth_m, dtype=np.float32),
+            "depth": np.ascontiguousarray(depth_m, dtype=np.float32),
             "K": np.asarray(frame.K, dtype=np.float64).copy(),
-            "mask": np.asarray(target.mask_visib, dtype=np.int8),
+            "mask": mask.astype(np.int8),
             "obj_id": np.int64(target.obj_id),
         }
 
@@ -262,6 +287,7 @@ class OccludedSceneEnv(gym.Env):
             if config.visibility is None
             else tuple(float(v) for v in config.visibility),
             "scene_config": config.to_dict(),
+            "sensor": {"depth_noise": self._sensor.depth_noise, "mask_noise": self._sensor.mask_noise},
         }
 
 

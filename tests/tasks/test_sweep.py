@@ -50,7 +50,8 @@ def test_user_estimator_sweep_writes_everything_and_resumes(tmp_path):
     more = SweepConfig(methods=(USER_ESTIMATOR,), deciles=(8, 9), per_decile=1, **SMALL)
     run_sweep(more, out, progress=False)
     assert (out / "records.jsonl").read_text().startswith(first)
-    assert sorted(_keys(out)) == [f"d8-i000/{USER_ESTIMATOR}", f"d9-i000/{USER_ESTIMATOR}"]
+    # SMALL has 1 distractor, not the default 3: the level is part of the key
+    assert sorted(_keys(out)) == [f"d8-i000/x1/{USER_ESTIMATOR}", f"d9-i000/x1/{USER_ESTIMATOR}"]
     run_sweep(more, out, progress=False)  # nothing left to do: nothing counted twice
     assert len(_keys(out)) == 2
 

@@ -1,0 +1,43 @@
+"""Sweeps: scenes per visibility decile x factor levels x methods -> scores, picks, tables, plots, rerun.
+
+One *instance* is one seeded scene whose target's visible fraction was requested in one decile
+band (or, in a natural-visibility sweep, left to the clutter). Each instance is evaluated in a
+grid of factor cells: clutter (``distractors``, a scene of its own per level), depth noise and
+mask noise (applied to the one rendered scene). For each cell every method estimates the
+target's pose from RGB-D + mask + the CAD model; the estimate is scored with the BOP19 errors
+(``tasks.scoring.pose_correctness``), and with ``pick`` a grasp planned from the estimate is
+executed by the simulated Robotiq 2F-85 (and once per scene from the ground-truth pose: the oracle).
+
+Outputs under ``out``: ``records.jsonl`` (one record per (instance, cell, method), keys in
+``tasks.sweep.plan``), ``summary.json``, ``results.md``, PNG plots, ``sweep.rrd`` and
+``sweep_config.json``. A killed run continues where it stopped when the same command runs again:
+finished records are kept, missing ones are computed, nothing is counted twice; a run with more
+levels, deciles or methods adds the new cells.
+
+Modules, one job each: ``config`` (what defines a sweep), ``plan`` (instances, cells, keys),
+``worker`` (running one scene), ``executors`` (where scenes run), ``summary`` (scores and
+factor comparisons), ``run`` (the driver that owns the records store).
+"""
+
+from tasks.sweep.config import N_DECILES, ORACLE, SweepConfig, decile_band, load_sweep_config
+from tasks.sweep.plan import InstanceTask, WorkItem, default_pool, plan_instances, record_key, sensor_cells
+from tasks.sweep.run import run_sweep, validate_sweep
+from tasks.sweep.summary import paired_difference, summarize_records
+
+__all__ = [
+    "N_DECILES",
+    "ORACLE",
+    "SweepConfig",
+    "InstanceTask",
+    "WorkItem",
+    "decile_band",
+    "default_pool",
+    "load_sweep_config",
+    "paired_difference",
+    "plan_instances",
+    "record_key",
+    "run_sweep",
+    "sensor_cells",
+    "summarize_records",
+    "validate_sweep",
+]

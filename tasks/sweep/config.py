@@ -1,0 +1,199 @@
+"""What defines a sweep: ``SweepConfig`` (saved beside its outputs) and its YAML/JSON loader."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tasks.errors import TasksError
+
+__all__ = [
+    "N_DECILES",
+    "ORACLE",
+    "DEFAULT_DISTRACTORS",
+    "FACTORS",
+    "SweepConfig",
+    "decile_band",
+    "load_sweep_config",
+    "parse_levels",
+]
+
+N_DECILES = 10
+ORACLE = "oracle"
+#: Clutter objects of a scene when the sweep does not say (the level whose keys carry no tag).
+DEFAULT_DISTRACTORS = 3
+#: The factors a sweep crosses with the deciles, in the order of a record key's tags.
+FACTORS = ("distractors", "depth_noise", "mask_noise")
+
+
+def decile_band(decile: int) -> tuple[float, float]:
+    """The requested visibility band of a decile: [d/10, (d+1)/10), the last one closed at 1.0."""
+    if not 0 <= decile < N_DECILES:
+        raise TasksError(f"decile {decile} is outside 0..9 (0 = 0-10 % visible, 9 = 90-100 %)")
+    return decile / N_DECILES, (decile + 1) / N_DECILES
+
+
+def parse_levels(name: str, value: Any, kind: type = float) -> tuple[Any, ...]:
+    """Factor levels from ``"0,0.5,1"``, a number or a list; sorted, duplicates dropped."""
+    if value is None:
+        raise TasksError(f"{name}: no levels given; pass a comma-separated list such as 0,0.5,1")
+    items = [v.strip() for v in value.split(",") if v.strip()] if isinstance(value, str) else (
+        list(value) if isinstance(value, list | tuple) else [value]
+    )
+    if not items:
+        raise TasksError(f"{name}: no levels given; pass a comma-separated list such as 0,0.5,1")
+    levels = []
+    for item in items:
+        try:
+            number = float(item)
+        except (TypeError, ValueError) as exc:
+            raise TasksError(f"{name}: level {item!r} is not a number; pass a comma-separated list such as 0,0.5,1") from exc
+        if isinstance(item, bool) or not math.isfinite(number) or number < 0:
+            raise TasksError(f"{name}: level {item!r}; levels are finite numbers >= 0")
+        if kind is int:
+            if number != int(number):
+                raise TasksError(f"{name}: level {item!r} is not a whole number of objects")
+            levels.append(int(number))
+        else:
+            levels.append(number)
+    return tuple(sorted(set(levels)))
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """Everything that defines a sweep (the resolved config is saved beside its outputs).
+
+    methods: built-in names (``waldo``, ``sam6d``, ``vit-ransac``, ``fpfh-icp``) or a user's
+        ``package.module:Name``. weights: method -> checkpoint path (default: shipped weights).
+    deciles: which visibility deciles (0 = 0-10 % visible ... 9 = 90-100 %).
+    natural: no occlusion control: ``10 x per_decile`` clutter scenes whose target visibility
+        falls as it happens (``--deciles natural``); ``deciles`` is then ignored.
+    per_decile: instances per decile. objects: target pool (default: the unseen test split and
+        the ``meshes``; with ``pick`` only the objects that fit the gripper, and the meshes).
+    meshes: ``PATH[:UNIT]`` custom meshes added to the library (unit mm|cm|m, default mm).
+    Factors, each a tuple of levels crossed with the deciles into a grid:
+        distractors: clutter objects per scene; depth_noise: depth-noise level (0 = exact, 1 =
+        the default sensor model, linear in between and beyond); mask_noise: mask corruption
+        severity in [0, 1] (0 = ground-truth visible mask).
+    grasp_planner: ``package.module:function`` with ``grasp_from_pose``'s signature, replacing it.
+    workers: processes (each builds its own renderers and estimators).
+    """
+
+    methods: tuple[str, ...] = ("waldo", "sam6d")
+    deciles: tuple[int, ...] = tuple(range(N_DECILES))
+    per_decile: int = 3
+    seed: int = 0
+    pick: bool = False
+    rerun: bool = False
+    grasp_planner: str | None = None
+    weights: Mapping[str, str] = field(default_factory=dict)
+    objects: tuple[str, ...] = ()
+    distractors: tuple[int, ...] = (DEFAULT_DISTRACTORS,)
+    depth_noise: tuple[float, ...] = (0.0,)
+    mask_noise: tuple[float, ...] = (0.0,)
+    meshes: tuple[str, ...] = ()
+    natural: bool = False
+    width: int = 640
+    height: int = 480
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        from tasks.methods import parse_methods
+
+        object.__setattr__(self, "methods", tuple(parse_methods(",".join(self.methods))))
+        object.__setattr__(self, "deciles", tuple(sorted({int(d) for d in self.deciles})))
+        object.__setattr__(self, "objects", tuple(self.objects))
+        object.__setattr__(self, "weights", dict(self.weights))
+        object.__setattr__(self, "distractors", parse_levels("distractors", self.distractors, int))
+        object.__setattr__(self, "depth_noise", parse_levels("depth_noise", self.depth_noise))
+        object.__setattr__(self, "mask_noise", parse_levels("mask_noise", self.mask_noise))
+        object.__setattr__(self, "meshes", tuple(_absolute_mesh(m) for m in self.meshes))
+        bad = [m for m in self.mask_noise if m > 1.0]
+        if bad:
+            raise TasksError(f"mask_noise levels {bad}: a corruption severity lies in [0, 1]")
+        for d in self.deciles:
+            decile_band(d)
+        if not self.deciles and not self.natural:
+            raise TasksError("a sweep needs at least one decile (e.g. --deciles all, or --deciles natural)")
+        if isinstance(self.per_decile, bool) or int(self.per_decile) < 1:
+            raise TasksError(f"per_decile={self.per_decile!r}; expected an integer >= 1")
+        if int(self.workers) < 1:
+            raise TasksError(f"workers={self.workers!r}; expected an integer >= 1")
+        unknown = sorted(set(self.weights) - set(self.methods))
+        if unknown:
+            raise TasksError(f"weights given for {unknown}, which are not among the methods {list(self.methods)}")
+
+    def levels(self) -> dict[str, tuple[Any, ...]]:
+        """Each factor's levels."""
+        return {name: getattr(self, name) for name in FACTORS}
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in out.items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> SweepConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise TasksError(f"sweep config: unknown keys {unknown}; known keys are {sorted(known)}")
+        kwargs = dict(data)
+        if kwargs.get("deciles") == "natural":
+            kwargs["deciles"], kwargs["natural"] = list(range(N_DECILES)), True
+        for key in ("methods", "deciles", "objects", "meshes"):
+            if key in kwargs and kwargs[key] is not None:
+                value = kwargs[key]
+                if key == "deciles" and value == "all":
+                    value = list(range(N_DECILES))
+                if isinstance(value, str):
+                    value = [v.strip() for v in value.split(",") if v.strip()]
+                if key == "deciles":
+                    value = _decile_ints(value)
+                kwargs[key] = tuple(value)
+        return cls(**kwargs)
+
+    def outcome_fields(self) -> dict[str, Any]:
+        """The fields that change what a record contains (a resumed run must agree on them).
+        Factor levels, deciles, methods and counts are not among them: a changed grid adds its
+        new cells beside the old ones."""
+        d = self.to_dict()
+        return {k: d[k] for k in ("seed", "pick", "grasp_planner", "weights", "objects", "meshes", "natural", "width", "height")}
+
+
+def _decile_ints(values: Any) -> list[int]:
+    out = []
+    for v in values:
+        try:
+            out.append(int(v))
+        except (TypeError, ValueError) as exc:
+            raise TasksError(f"deciles {values!r}: expected 'all', 'natural' or integers 0..9 separated by commas") from exc
+    return out
+
+
+def _absolute_mesh(spec: str) -> str:
+    """``PATH[:UNIT]`` with an absolute path (workers and resumed runs may start elsewhere)."""
+    from tasks.commands.scenes import parse_mesh_arg
+
+    path, unit = parse_mesh_arg(str(spec))
+    return f"{path.expanduser().resolve()}:{unit}"
+
+
+def load_sweep_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a YAML or JSON sweep config (safe loader) as a dict of ``SweepConfig`` fields."""
+    import yaml
+
+    p = Path(path)
+    try:
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise TasksError(f"sweep config {p} does not exist") from exc
+    except yaml.YAMLError as exc:
+        raise TasksError(f"sweep config {p} is not valid YAML/JSON: {exc}") from exc
+    if not isinstance(data, dict):
+        raise TasksError(f"sweep config {p} must hold a mapping of options, got {type(data).__name__}")
+    return data

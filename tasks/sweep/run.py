@@ -1,0 +1,170 @@
+"""The sweep driver: validate, claim the folder, plan, run the missing work on an executor, append
+each record to the crash-safe store as it arrives, then summarise and write tables, plots and
+the rerun recording. Only this driver writes the store, whichever executor runs the work."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from tasks.errors import TasksError
+from tasks.records import RecordStore, write_json_atomic
+from tasks.sweep.config import ORACLE, SweepConfig
+from tasks.sweep.executors import LocalExecutor
+from tasks.sweep.plan import default_pool, plan_instances, sensor_cells, sweep_library, work_items
+from tasks.sweep.summary import summarize_records
+from tasks.sweep.worker import grasp_planner
+
+__all__ = ["run_sweep", "validate_sweep", "recorder_close"]
+
+logger = logging.getLogger(__name__)
+
+
+def _check_resume(out: Path, config: SweepConfig) -> None:
+    """Refuse a folder holding records of a sweep with other outcome settings; a folder whose saved
+    settings have no records yet (an earlier start that failed) takes the new settings."""
+    saved_path = out / "sweep_config.json"
+    if not saved_path.exists():
+        return
+    records = out / "records.jsonl"
+    if not records.is_file() or not records.read_bytes().strip():
+        logger.info("%s: no records yet; the saved settings are replaced by this run's", out)
+        return
+    try:
+        saved = json.loads(saved_path.read_text(encoding="utf-8"))
+        theirs = SweepConfig.from_dict(saved).outcome_fields()
+    except (json.JSONDecodeError, TasksError) as exc:
+        raise TasksError(f"{saved_path} is unreadable ({exc}); it belongs to the records beside it: choose another --out") from exc
+    mine = config.outcome_fields()
+    if theirs != mine:
+        diff = {k: (theirs[k], mine[k]) for k in mine if theirs.get(k) != mine[k]}
+        raise TasksError(
+            f"{out} holds a sweep with different settings {diff} (saved, requested); "
+            "resume with the same settings or choose another --out"
+        )
+
+
+def _merged_config(out: Path, config: SweepConfig) -> SweepConfig:
+    """The config saved for the folder: this run's, with the factor levels, deciles and methods of
+    earlier runs kept (their records stay part of the folder's summary)."""
+    saved_path = out / "sweep_config.json"
+    if not saved_path.exists() or not (out / "records.jsonl").is_file():
+        return config
+    saved = SweepConfig.from_dict(json.loads(saved_path.read_text(encoding="utf-8")))
+    return dataclasses.replace(
+        config,
+        methods=tuple(dict.fromkeys([*saved.methods, *config.methods])),
+        deciles=tuple(sorted({*saved.deciles, *config.deciles})),
+        per_decile=max(saved.per_decile, config.per_decile),
+        **{k: tuple(sorted({*getattr(saved, k), *getattr(config, k)})) for k in ("distractors", "depth_noise", "mask_noise")},
+    )
+
+
+def validate_sweep(config: SweepConfig) -> list[str]:
+    """Everything a sweep needs, checked before its folder is claimed: the custom meshes, the
+    object pool, every method (a plug-in imports, a learned method's weights load), the grasp
+    planner. Returns the pool."""
+    pool = default_pool(config, sweep_library(config))
+    for method in config.methods:
+        from tasks.methods import build_estimator
+
+        build_estimator(method, config.weights.get(method), seed=config.seed)  # raises naming the problem
+    grasp_planner(config.grasp_planner)  # every worker loads it
+    return pool
+
+
+def run_sweep(config: SweepConfig, out_dir: str | os.PathLike[str], progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) a sweep; writes every output under ``out_dir`` and returns the summary."""
+    from tasks.report import markdown_report, write_plots
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise TasksError(f"--out {out} is a file; a sweep writes a folder")
+    pool = validate_sweep(config)  # before the folder is claimed: a failed start leaves no settings behind
+    out.mkdir(parents=True, exist_ok=True)
+    _check_resume(out, config)
+    folder_config = _merged_config(out, config)
+    write_json_atomic(out / "sweep_config.json", folder_config.to_dict())
+    tasks = plan_instances(config, pool)
+    store = RecordStore(out / "records.jsonl")
+    items = work_items(config, tasks, store)
+    n_records = sum(item.n_records for item in items)
+    logger.info("sweep: %d scenes planned, %d records done, %d scenes (%d records) to run", len(tasks), len(store), len(items), n_records)
+
+    recorder = None
+    if config.rerun:
+        from tasks.rerun_log import SweepRecorder
+
+        # a fresh recording id per run: a resumed run's file opens beside the earlier one
+        recorder = SweepRecorder(out / "sweep.rrd.partial", recording_name=f"{out.name} {time.strftime('%Y-%m-%d %H:%M:%S')}")
+    # a step per (scene, sensor cell), numbered by its place in the plan, so that a resumed run's
+    # scenes do not start again at 0; scenes are logged in plan order although workers finish out of order
+    cells = sensor_cells(config)
+    plan_step = {(t.scene_key, c): i * len(cells) + j for i, t in enumerate(tasks) for j, c in enumerate(cells)}
+
+    def logged_cells(item: Any) -> list[Any]:
+        return [c for c, ms in item.cells if any(m != ORACLE for m in ms)]
+
+    if recorder is not None:
+        recorder.expect(plan_step[(item.task.scene_key, c)] for item in items for c in logged_cells(item))
+
+    bar = tqdm(total=n_records, desc="sweep", unit="record", disable=not progress)
+    try:
+        with LocalExecutor(config, pool, config.workers) as executor:
+            for item, records, logs in executor.run(items):
+                for rec in records:
+                    store.add(rec)
+                if recorder is not None:
+                    by_cell = dict(logs)
+                    for c in logged_cells(item):
+                        step = plan_step[(item.task.scene_key, c)]
+                        recorder.submit(step, [dataclasses.replace(it, instance_index=step) for it in by_cell.get(c, [])])
+                bar.update(len(records))
+    finally:
+        bar.close()
+        if recorder is not None:
+            recorder_close(recorder, out, store, folder_config)
+
+    summary = summarize_records(store, _wanted(folder_config), folder_config.levels())
+    summary["config"] = folder_config.to_dict()
+    write_json_atomic(out / "summary.json", summary)
+    (out / "results.md").write_text(markdown_report(summary), encoding="utf-8")
+    write_plots(summary, out)
+    return summary
+
+
+def _wanted(config: SweepConfig) -> list[str]:
+    return list(config.methods) + ([ORACLE] if config.pick else [])
+
+
+def recorder_close(recorder: Any, out: Path, store: RecordStore, config: SweepConfig) -> None:
+    """Add the per-decile bar charts, close the recording and compact it into place."""
+    try:
+        summary = summarize_records(store, _wanted(config), config.levels())
+        for method, m in summary["methods"].items():
+            recorder.log_decile_scalars(method, [None if d is None else d["ar"] for d in m["per_decile"]], "ar")
+            if m.get("pick"):
+                recorder.log_decile_scalars(method, [None if d is None else d["success_rate"] for d in m["pick"]["per_decile"]], "pick")
+    except TasksError:
+        pass  # nothing scored yet: the recording keeps what was logged
+    recorder.close()
+    from tasks.rerun_log import optimize_recording
+
+    partial = out / "sweep.rrd.partial"
+    final = out / "sweep.rrd"
+    if final.exists():  # a resumed run: keep earlier instances' recording beside the new one
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        os.replace(final, out / f"sweep.{stamp}.rrd")
+    # the logged file has a few small chunks per entity and step; the viewer loads the compacted one faster
+    if optimize_recording(partial, out / "sweep.rrd.optimized"):
+        os.replace(out / "sweep.rrd.optimized", final)
+        partial.unlink()
+    else:
+        os.replace(partial, final)

@@ -1,0 +1,327 @@
+"""The worker side of a sweep: one process (or actor) builds its environment, estimators and
+object models once, then runs work items: a scene, generated once, evaluated in each of its
+sensor cells by each method, scored and (with ``pick``) grasped.
+
+A work item's records depend only on (seed, decile, index, factors) and the methods' own seeds,
+never on which worker ran it or what it ran before.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from tasks.errors import TasksError
+from tasks.sensor import SensorFactors, apply_sensor
+from tasks.sweep.config import N_DECILES, ORACLE, SweepConfig
+from tasks.sweep.plan import InstanceTask, WorkItem, factor_values, record_key, sweep_library
+
+__all__ = ["InstanceRunner", "grasp_planner", "worker_init", "worker_run"]
+
+logger = logging.getLogger(__name__)
+
+
+class InstanceRunner:
+    """Runs work items with resources built once (env, renderer, estimators, object models)."""
+
+    def __init__(self, config: SweepConfig, pool: Sequence[str]) -> None:
+        import torch
+
+        torch.set_num_threads(1)  # one thread per worker process; the pool uses the cores
+        from sim_scenes.mesh_render import MeshRenderer
+        from tasks.methods import build_estimator
+
+        self.config = config
+        self.library = sweep_library(config)
+        env_kwargs = {"width": config.width, "height": config.height, "objects": list(pool), "library": self.library}
+        if config.pick:
+            from tasks.envs.pick_env import OccludedPickEnv
+
+            self.env: Any = OccludedPickEnv(**env_kwargs)
+        else:
+            from tasks.envs.pose_env import OccludedPoseEnv
+
+            self.env = OccludedPoseEnv(**env_kwargs)
+        self.renderer = MeshRenderer()
+        self.estimators = {m: build_estimator(m, config.weights.get(m), seed=config.seed) for m in config.methods}
+        self.planner = grasp_planner(config.grasp_planner)
+        self._object_models: dict[int, Any] = {}
+        self._scoring_models: dict[int, Any] = {}
+
+    def object_model(self, obj_id: int) -> Any:
+        if obj_id not in self._object_models:
+            from waldo.templates import prepare_object_model
+
+            asset = self.library.get(obj_id)
+            self._object_models[obj_id] = prepare_object_model(
+                asset.mesh_mm, obj_id, self.renderer, diameter_mm=asset.model_info.diameter_mm, name=asset.name
+            )
+        return self._object_models[obj_id]
+
+    def scoring_model(self, obj_id: int) -> Any:
+        if obj_id not in self._scoring_models:
+            from tasks.scoring import ScoringModel
+
+            asset = self.library.get(obj_id)
+            self._scoring_models[obj_id] = ScoringModel.from_mesh(asset.mesh_mm, asset.model_info)
+        return self._scoring_models[obj_id]
+
+    def _reset(self, task: InstanceTask) -> tuple[dict[str, Any], dict[str, Any]]:
+        return self.env.reset(
+            seed=task.seed, options={"visibility": task.band, "object": task.target, "distractors": task.distractors}
+        )
+
+    def run(self, item: WorkItem) -> tuple[list[dict[str, Any]], list[Any]]:
+        """Every record of ``item`` (and its rerun log items, when the sweep records)."""
+        from sim_scenes.errors import SimScenesError
+
+        task = item.task
+        base: dict[str, Any] = {
+            "instance_id": task.instance_id,
+            "decile": task.decile,
+            "index": task.index,
+            "scene_seed": task.seed,
+            "requested_visibility": None if task.band is None else list(task.band),
+            "target": task.target,
+        }
+        t0 = time.perf_counter()
+        try:
+            obs, info = self._reset(task)
+        except (SimScenesError, TasksError) as exc:
+            reason = f"scene could not be generated: {exc}"
+            return [
+                {**base, "key": record_key(task, None if m == ORACLE else cell, m), "method": m,
+                 "factors": factor_values(task, None if m == ORACLE else cell), "status": "no_scene", "reason": reason}
+                for cell, methods in item.cells for m in methods
+            ], []
+        scene_s = time.perf_counter() - t0
+        frame = self.env.frame
+        target = frame.target
+        obj_id = int(target.obj_id)
+        scene_seed = int(info["scene_config"]["seed"])
+        base.update(
+            {
+                "obj_id": obj_id,
+                "obj_name": info["obj_name"],
+                "visib_fract": float(target.visib_fract),
+                "achieved_decile": min(int(math.floor(float(target.visib_fract) * N_DECILES)), N_DECILES - 1),
+                "width": int(frame.width),
+                "diameter_mm": float(self.library.get(obj_id).model_info.diameter_mm),
+                "scene_s": scene_s,
+            }
+        )
+        model = self.object_model(obj_id)
+        records: list[dict[str, Any]] = []
+        logs: list[Any] = []
+        fresh = True  # the pick physics is as reset left it
+        for cell, methods in item.cells:
+            depth_m, mask = apply_sensor(obs["depth"], obs["mask"], cell, scene_seed)
+            sensed = {**obs, "depth": depth_m, "mask": mask}
+            cell_logs = []
+            for method in methods:
+                oracle = method == ORACLE
+                if oracle:
+                    R, t, score, status, reason, timings, est_extra = target.R_cam_obj, target.t_cam_obj_mm, 1.0, "ok", "", {}, {}
+                else:
+                    R, t, score, status, reason, timings, est_extra = self._estimate(method, sensed, model, obj_id)
+                rec = {**base, "key": record_key(task, None if oracle else cell, method), "method": method,
+                       "factors": factor_values(task, None if oracle else cell), "status": status, "reason": reason,
+                       "timings_s": timings}
+                if R is not None:
+                    rec.update(self._score(R, t, score, frame, obj_id))
+                else:
+                    rec.update({"R": None, "t_mm": None, "score": None, "correctness": 0.0})
+                path = None
+                if self.config.pick:
+                    if not fresh:
+                        self.env.restart_episode()  # the same frame's physics, rebuilt: no new scene
+                    pick, path = self._pick(R, t)
+                    fresh = False
+                    rec["pick"] = pick
+                records.append(rec)
+                if self.config.rerun and not oracle:
+                    cell_logs.append(self._log_item(task, cell, rec, frame, sensed, model, R, t, est_extra, path))
+            if cell_logs:
+                logs.append((cell, cell_logs))
+        return records, logs
+
+    def _estimate(self, method: str, obs: Mapping[str, Any], model: Any, obj_id: int) -> tuple:
+        from waldo.errors import WaldoError
+        from waldo.types import NoEstimate, Observation
+
+        observation = Observation(
+            rgb=obs["rgb"], depth_m=obs["depth"], K=obs["K"], mask=np.asarray(obs["mask"], dtype=bool), obj_id=obj_id
+        )
+        estimator = self.estimators[method]
+        t0 = time.perf_counter()
+        try:
+            result = estimator.estimate(observation, model)
+        except WaldoError as exc:
+            result = NoEstimate(obj_id=obj_id, reason=f"{type(exc).__name__}: {exc}")
+        except Exception as exc:  # noqa: BLE001 - one failing instance (e.g. a user's estimator) must not end the sweep
+            logger.warning("%s raised on %s: %s: %s (recorded as a miss)", method, observation.obj_id, type(exc).__name__, exc)
+            wall = time.perf_counter() - t0
+            return None, None, None, "estimator_error", f"{type(exc).__name__}: {exc}", {"total": wall}, {}
+        wall = time.perf_counter() - t0
+        diag = getattr(estimator, "last_diagnostics", None)  # waldo.types.EstimateDiagnostics, if offered
+        extra: dict[str, Any] = {}
+        if diag is not None:
+            extra = {"obs_points_cam_mm": diag.obs_points_cam_mm, "obs_prob_bg": diag.obs_prob_bg,
+                     "hypotheses": list(diag.hypotheses)}
+        if isinstance(result, NoEstimate):
+            return None, None, None, "no_estimate", result.reason, {"total": wall, **result.timings_s}, extra
+        if not isinstance(result, Sequence) or isinstance(result, str):
+            problem = f"the estimator returned a {type(result).__name__}, not a list of PoseEstimates or a NoEstimate"
+            return None, None, None, "invalid_estimate", problem, {"total": wall}, extra
+        if not result:
+            return None, None, None, "no_estimate", "the estimator returned no pose", {"total": wall}, extra
+        from tasks.scoring.pose_checks import pose_problem, scale_problem
+
+        best = result[0]
+        # the rules `score` applies to a results CSV, at the source: a bad estimate is a miss with its
+        # reason (a NaN pose used to end the sweep in the scorer)
+        problem = pose_problem(getattr(best, "R_cam_obj", None), getattr(best, "t_cam_obj_mm", None))
+        if problem is None:
+            try:
+                score = float(best.score)
+            except (AttributeError, TypeError, ValueError):
+                score = math.nan
+            if not math.isfinite(score):
+                problem = f"the score is {getattr(best, 'score', None)!r}; an estimate needs a finite confidence"
+        if problem is not None:
+            logger.warning("%s on %s: invalid estimate (%s), recorded as a miss", method, observation.obj_id, problem)
+            return None, None, None, "invalid_estimate", problem, {"total": wall}, extra
+        extra.setdefault("hypotheses", [(e.R_cam_obj, e.t_cam_obj_mm) for e in result[1:]
+                                        if pose_problem(getattr(e, "R_cam_obj", None), getattr(e, "t_cam_obj_mm", None)) is None])
+        timings = {"total": wall, **{k: float(v) for k, v in getattr(best, "timings_s", {}).items()}}
+        # a unit or scale mistake is scored as given, with the warning as the record's reason
+        reason = scale_problem(best.t_cam_obj_mm, model.diameter_mm, observation.depth_m, observation.mask) or ""
+        if reason:
+            logger.warning("%s on %s: implausible translation: %s", method, observation.obj_id, reason)
+        return np.asarray(best.R_cam_obj), np.asarray(best.t_cam_obj_mm), score, "ok", reason, timings, extra
+
+    def _score(self, R: np.ndarray, t: np.ndarray, score: float, frame: Any, obj_id: int) -> dict[str, Any]:
+        from tasks.scoring import pose_correctness
+
+        # scored against the exact rendered depth: the errors judge the pose, not the sensor
+        pc = pose_correctness(R, t, frame.target, self.scoring_model(obj_id), frame.K, frame.depth_m, self.renderer)
+        return {
+            "R": np.asarray(R, dtype=np.float64).reshape(9).tolist(),
+            "t_mm": np.asarray(t, dtype=np.float64).reshape(3).tolist(),
+            "score": float(score),
+            "vsd_errors": [float(v) for v in pc.vsd_errors],
+            "mssd_mm": float(pc.mssd_mm),
+            "mspd_px": float(pc.mspd_px),
+            "ar_vsd": pc.ar_vsd,
+            "ar_mssd": pc.ar_mssd,
+            "ar_mspd": pc.ar_mspd,
+            "correctness": pc.correctness,
+        }
+
+    def _pick(self, R: np.ndarray | None, t: np.ndarray | None) -> tuple[dict[str, Any], np.ndarray | None]:
+        if R is None:
+            return {"success": False, "reason": "no pose estimate"}, None
+        env = self.env
+        pose = _Pose(np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64))
+        try:
+            grasp = self.planner(pose, env.target_asset, env.frame.T_world_cam, env.table_top_z_mm)
+        except (TasksError, ValueError) as exc:
+            return {"success": False, "reason": f"grasp planning failed: {exc}"}, None
+        if grasp is None:
+            return {"success": False, "reason": "no executable grasp for this pose"}, None
+        action = grasp.to_action() if hasattr(grasp, "to_action") else grasp
+        t0 = time.perf_counter()
+        _, reward, _, _, info = env.step(action)
+        wall = time.perf_counter() - t0
+        pick = {
+            "success": bool(info.get("success", reward > 0)),
+            "reason": str(info.get("reason", "")),
+            "lift_height_m": info.get("lift_height_m"),
+            "left_contact": info.get("left_contact"),
+            "right_contact": info.get("right_contact"),
+            "clutter_contacts": info.get("clutter_contacts", []),
+            "support_contact": info.get("support_contact"),
+            "sim_time_s": info.get("sim_time_s"),
+            "wall_s": wall,
+        }
+        trajectory = info.get("gripper_path_world_m")
+        return pick, None if trajectory is None else np.asarray(trajectory)
+
+    def _log_item(self, task: InstanceTask, cell: SensorFactors, rec: Mapping[str, Any], frame: Any,
+                  sensed: Mapping[str, Any], model: Any, R: Any, t: Any, extra: Mapping[str, Any],
+                  path: np.ndarray | None) -> Any:
+        from tasks.rerun_log import InstanceLog
+
+        names = [self.library.get(int(inst.obj_id)).name for inst in frame.instances]
+        vsd = rec.get("vsd_errors")
+        metrics = {"correctness": rec.get("correctness"), "mssd_mm": rec.get("mssd_mm"), "mspd_px": rec.get("mspd_px"),
+                   "vsd": None if not vsd else float(np.mean(vsd))}
+        return InstanceLog(
+            instance_index=0,  # the scene's place in the plan, set by run_sweep
+            method=str(rec["method"]),
+            rgb=frame.rgb,
+            depth_m=sensed["depth"],  # what the estimator saw
+            segmentation=frame.segmentation,
+            K=frame.K,
+            T_world_cam_mm=frame.T_world_cam,
+            model_vertices_mm=model.vertices_mm,
+            model_faces=model.faces,
+            R_gt=frame.target.R_cam_obj,
+            t_gt_mm=frame.target.t_cam_obj_mm,
+            R_est=None if R is None else np.asarray(R),
+            t_est_mm=None if t is None else np.asarray(t),
+            instance_names=names,
+            obs_points_cam_mm=extra.get("obs_points_cam_mm"),
+            obs_prob_bg=extra.get("obs_prob_bg"),
+            hypotheses=list(extra.get("hypotheses", ())),
+            gripper_path_world_m=path,
+            instance_id=task.instance_id,
+            model_name=str(rec.get("obj_name") or task.target),
+            visib_fract=rec.get("visib_fract"),
+            status=str(rec.get("status", "")),
+            reason=str(rec.get("reason", "")),
+            metrics=metrics,
+            pick=rec.get("pick"),
+            factors=factor_values(task, cell),
+        )
+
+
+@dataclass(frozen=True)
+class _Pose:
+    R_cam_obj: np.ndarray
+    t_cam_obj_mm: np.ndarray
+
+
+def grasp_planner(spec: str | None) -> Any:
+    """``tasks.grasping.grasp_from_pose`` or the user's ``package.module:function``."""
+    if spec is None:
+        from tasks.grasping import grasp_from_pose
+
+        return grasp_from_pose
+    from tasks.plugins import load_callable
+
+    return load_callable(spec, "grasp planner")
+
+
+_WORKER: InstanceRunner | None = None
+
+
+def worker_init(config: SweepConfig, pool: Sequence[str]) -> None:
+    """Process initialiser: the process's one ``InstanceRunner``."""
+    global _WORKER
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    _WORKER = InstanceRunner(config, pool)
+
+
+def worker_run(item: WorkItem) -> tuple[list[dict[str, Any]], list[Any]]:
+    """Run one work item in this process's runner (``worker_init`` first)."""
+    if _WORKER is None:
+        raise RuntimeError("sweep worker was not initialised")
+    return _WORKER.run(item)
