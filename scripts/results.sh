@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Regenerates everything under results/ (one command): the fixed unseen-object evaluation dataset,
-# the methods + ablations table, the method benchmark, and the standard occlusion sweep.
-# Each step resumes if interrupted. Pass --quick to skip the (long) standard sweep.
+# the methods + ablations table, the method benchmark, the standard occlusion sweep and the sensor
+# track (depth noise x mask noise). Each step resumes if interrupted. Pass --quick to skip the
+# (long) sweeps.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -17,4 +18,9 @@ if [ "${1:-}" != "--quick" ]; then
   $wb sweep --config configs/standard_sweep.yaml --out runs/standard
   mkdir -p results/sweep
   cp runs/standard/{summary.json,results.md,recall_per_decile.png,pick_per_decile.png,ar_vs_uar.png,sweep_config.json} results/sweep/
+  # the sensor track: every method at depth noise {0, 0.5, 1} x mask noise {0, 0.5}, paired scenes
+  $wb sweep --config configs/sensor_sweep.yaml --out runs/sensor
+  mkdir -p results/sensor
+  cp runs/sensor/{summary.json,results.md,sweep_config.json,recall_per_decile.png,pick_per_decile.png,ar_vs_uar.png} results/sensor/
+  cp runs/sensor/{uar_by_depth_noise.png,uar_by_mask_noise.png,heatmap_depth_noise.png,heatmap_mask_noise.png} results/sensor/
 fi

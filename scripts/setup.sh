@@ -17,4 +17,4 @@ fi
 python3 -m uv --version >/dev/null 2>&1 || python3 -m pip install -q uv
 # Precompiled bytecode: this environment may set PYTHONDONTWRITEBYTECODE, and compiling torch on
 # every import costs ~10 s per process.
-python3 -m uv sync --frozen --extra dev --quiet --compile-bytecode
+python3 -m uv sync --frozen --extra dev --extra ray --quiet --compile-bytecode

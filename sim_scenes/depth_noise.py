@@ -6,6 +6,22 @@ missing measurements where the depth jumps (object boundaries, where real sensor
 mixed pixels or shadowed projector patterns), and missing blobs (specular or dark patches),
 plus sparse single-pixel dropouts and a working range outside which nothing is measured.
 
+How the defaults compare with published measurements (z = distance along the optical axis):
+
+| quantity | 0.5 m | 1.0 m | 1.5 m | source |
+|---|---|---|---|---|
+| axial sigma, this model's default (level 1) | 1.2 mm | 1.9 mm | 3.5 mm | |
+| Kinect v1, sigma_z = 1.2 mm + 1.9 mm/m^2 (z - 0.4 m)^2 | 1.2 mm | 1.9 mm | 3.5 mm | Nguyen, Izadi, Lovell 2012 (3DIMPVT), 10-60 deg incidence |
+| Kinect v1, quadratic fit to 4 cm at 5 m | 0.4 mm | 1.6 mm | 3.6 mm | Khoshelham, Elberink 2012 (Sensors 12(2)) |
+| RealSense D435, RMS = z^2 x 0.08 px / (f 675 px x 50 mm) | 0.6 mm | 2.4 mm | 5.3 mm | Intel D400 tuning white paper (Grunnet-Jepsen et al.), 1280x720 |
+
+So level 1 is a Kinect-v1 / good active-stereo sensor at tabletop range, and level 1.5-2
+approaches a D435 at 1-1.5 m. Depth edges: a structured-light sensor loses a shadow band of
+``f B (1/z_near - 1/z_far)`` pixels beside an occluding edge, about 5 px for a 10 cm step at 1 m
+on a Kinect v1 (f 580 px, B 75 mm). The first default (a 1 px widening: a band of ~4 px at 60 %
+dropout, ~2.4 px lost on average) was half of that; ``edge_width_px`` is now 2 (a ~6 px band,
+~3.6 px lost on average, on both sides of the edge where real shadows fall on one).
+
 Invalid pixels are 0. The model is off by default; when off, ``apply_depth_noise`` returns
 the depth unchanged and draws nothing from the generator, so switching it off never shifts
 the random stream of whoever shares the generator.
@@ -56,7 +72,7 @@ class DepthNoiseModel:
     sigma_quad_per_m: float = 0.0019
     sigma_offset_m: float = 0.4
     edge_jump_m: float = 0.03
-    edge_width_px: int = 1
+    edge_width_px: int = 2  # a 10 cm step at 1 m shadows ~5 px on a Kinect v1: see the module docs
     edge_dropout_prob: float = 0.6
     holes_per_image: float = 4.0
     hole_radius_px: tuple[float, float] = (2.0, 10.0)

@@ -58,6 +58,20 @@ def factor_report(summary: dict[str, Any]) -> str:
     base level with their bootstrap 95 % intervals, as markdown ("" without factors)."""
     lines: list[str] = []
     base = summary.get("base_factors", {})
+    cells = summary.get("cells", [])
+    if len(cells) > 1:
+        swept = [k for k, v in summary.get("levels", {}).items() if len(v) > 1]
+        lines += ["", "## Every cell of the grid", "", "| method | " + " | ".join(swept) + " | UAR | AR | pick | instances |",
+                  "|---|" + "---|" * (len(swept) + 4)]
+        names = list(dict.fromkeys(m for c in cells for m in c["methods"]))
+        for name in names:
+            for c in cells:
+                m = c["methods"].get(name)
+                if m is None:
+                    continue
+                pick = (m.get("pick") or {}).get("success_rate")
+                levels = " | ".join(f"{c['factors'][k]:g}" for k in swept)
+                lines.append(f"| {name} | {levels} | {_fmt(m.get('uar'))} | {_fmt(m.get('ar'))} | {_fmt(pick, 2)} | {m['n_instances']} |")
     for factor, fs in summary.get("factors", {}).items():
         levels = fs["levels"]
         others = ", ".join(f"{k} {v:g}" for k, v in base.items() if k != factor)

@@ -45,7 +45,9 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--width", type=int)
     p.add_argument("--height", type=int)
-    p.add_argument("--workers", type=int, help="processes (default 2)")
+    p.add_argument("--workers", type=int, help="processes, or Ray actors (default 2)")
+    p.add_argument("--executor", choices=("local", "ray"), help="local processes (default) or Ray actors")
+    p.add_argument("--ray-address", metavar="ADDR", help="Ray cluster to join (e.g. auto, or host:6379; default: a private local one)")
     p.add_argument("--out", required=True, help="output folder, e.g. runs/NAME")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(handler=_run)
@@ -70,6 +72,8 @@ def _run(args: argparse.Namespace) -> int:
         "width": args.width,
         "height": args.height,
         "workers": args.workers,
+        "executor": args.executor,
+        "ray_address": args.ray_address,
     }
     options.update({k: v for k, v in flags.items() if v is not None})
     if args.mesh:

@@ -15,7 +15,7 @@ finished records are kept, missing ones are computed, nothing is counted twice; 
 levels, deciles or methods adds the new cells.
 
 Modules, one job each: ``config`` (what defines a sweep), ``plan`` (instances, cells, keys),
-``worker`` (running one scene), ``executors`` (where scenes run), ``summary`` (scores and
+``worker`` (running one scene; ``tasks.executors`` runs workers here or on Ray), ``summary`` (scores and
 factor comparisons), ``run`` (the driver that owns the records store).
 """
 

@@ -81,7 +81,9 @@ class SweepConfig:
         the default sensor model, linear in between and beyond); mask_noise: mask corruption
         severity in [0, 1] (0 = ground-truth visible mask).
     grasp_planner: ``package.module:function`` with ``grasp_from_pose``'s signature, replacing it.
-    workers: processes (each builds its own renderers and estimators).
+    workers: processes or Ray actors (each builds its own renderers and estimators).
+    executor: ``local`` (this machine's processes) or ``ray`` (actors on a Ray cluster at
+        ``ray_address``, or a private local instance when it is None); see ``tasks.executors``.
     """
 
     methods: tuple[str, ...] = ("waldo", "sam6d")
@@ -101,6 +103,8 @@ class SweepConfig:
     width: int = 640
     height: int = 480
     workers: int = 2
+    executor: str = "local"
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         from tasks.methods import parse_methods
@@ -124,6 +128,12 @@ class SweepConfig:
             raise TasksError(f"per_decile={self.per_decile!r}; expected an integer >= 1")
         if int(self.workers) < 1:
             raise TasksError(f"workers={self.workers!r}; expected an integer >= 1")
+        from tasks.executors import EXECUTORS
+
+        if self.executor not in EXECUTORS:
+            raise TasksError(f"executor={self.executor!r}: choose one of {list(EXECUTORS)}")
+        if self.ray_address and self.executor != "ray":
+            raise TasksError(f"ray_address={self.ray_address!r} needs executor 'ray'")
         unknown = sorted(set(self.weights) - set(self.methods))
         if unknown:
             raise TasksError(f"weights given for {unknown}, which are not among the methods {list(self.methods)}")

@@ -1,10 +1,12 @@
 """The sweep driver: validate, claim the folder, plan, run the missing work on an executor, append
 each record to the crash-safe store as it arrives, then summarise and write tables, plots and
-the rerun recording. Only this driver writes the store, whichever executor runs the work."""
+the rerun recording. Only this driver writes the store, whichever executor (``tasks.executors``:
+this machine's processes, or Ray actors) runs the work."""
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -15,12 +17,12 @@ from typing import Any
 from tqdm import tqdm
 
 from tasks.errors import TasksError
+from tasks.executors import make_executor
 from tasks.records import RecordStore, write_json_atomic
 from tasks.sweep.config import ORACLE, SweepConfig
-from tasks.sweep.executors import LocalExecutor
 from tasks.sweep.plan import default_pool, plan_instances, sensor_cells, sweep_library, work_items
 from tasks.sweep.summary import summarize_records
-from tasks.sweep.worker import grasp_planner
+from tasks.sweep.worker import InstanceRunner, grasp_planner
 
 __all__ = ["run_sweep", "validate_sweep", "recorder_close"]
 
@@ -117,8 +119,9 @@ def run_sweep(config: SweepConfig, out_dir: str | os.PathLike[str], progress: bo
 
     bar = tqdm(total=n_records, desc="sweep", unit="record", disable=not progress)
     try:
-        with LocalExecutor(config, pool, config.workers) as executor:
-            for item, records, logs in executor.run(items):
+        factory = functools.partial(InstanceRunner, config, pool)
+        with make_executor(config.executor, factory, config.workers, config.ray_address) as executor:
+            for item, (records, logs) in executor.run(items):
                 for rec in records:
                     store.add(rec)
                 if recorder is not None:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -23,7 +22,7 @@ from tasks.sensor import SensorFactors, apply_sensor
 from tasks.sweep.config import N_DECILES, ORACLE, SweepConfig
 from tasks.sweep.plan import InstanceTask, WorkItem, factor_values, record_key, sweep_library
 
-__all__ = ["InstanceRunner", "grasp_planner", "worker_init", "worker_run"]
+__all__ = ["InstanceRunner", "grasp_planner"]
 
 logger = logging.getLogger(__name__)
 
@@ -308,20 +307,3 @@ def grasp_planner(spec: str | None) -> Any:
     from tasks.plugins import load_callable
 
     return load_callable(spec, "grasp planner")
-
-
-_WORKER: InstanceRunner | None = None
-
-
-def worker_init(config: SweepConfig, pool: Sequence[str]) -> None:
-    """Process initialiser: the process's one ``InstanceRunner``."""
-    global _WORKER
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    _WORKER = InstanceRunner(config, pool)
-
-
-def worker_run(item: WorkItem) -> tuple[list[dict[str, Any]], list[Any]]:
-    """Run one work item in this process's runner (``worker_init`` first)."""
-    if _WORKER is None:
-        raise RuntimeError("sweep worker was not initialised")
-    return _WORKER.run(item)
