@@ -15,7 +15,7 @@ import sys
 __all__ = ["main", "COMMANDS"]
 
 #: Subcommand name -> module under tasks.commands. A module missing here is simply not offered.
-COMMANDS: tuple[str, ...] = ("scenes", "estimate", "score", "train", "sweep", "bench", "ablate")
+COMMANDS: tuple[str, ...] = ("scenes", "detect", "estimate", "score", "train", "sweep", "bench", "ablate")
 
 
 def _build_parser() -> argparse.ArgumentParser:

@@ -2,7 +2,12 @@
 
 Every target instance is estimated from its ground-truth visible mask (optionally corrupted by
 the paper's mask augmentations, ``waldo.augment.corrupt_mask``, to stand in for an imperfect
-detector). Template preparation is done once per object and reported apart from the
+detector), or with ``masks="detector"`` from a detector's mask: the best (highest-scored)
+detection of its object in its image (``waldo.detection.match_target``), from a detections file
+or from running the detector (``tasks.detect``); a target without one is a miss with reason
+``not_detected``. ``EstimationRun.extra["masks"]`` keeps, per target, the detection's score and
+its IoU with the ground-truth visible mask, so failures can be told apart (not found, wrong
+mask, wrong pose). Template preparation is done once per object and reported apart from the
 per-instance times. Instances without an estimate keep their reason and get no row (scoring
 counts them as misses): a ``NoEstimate``, an estimator that raised on that instance, or an
 estimate that fails ``tasks.scoring.pose_checks.pose_problem`` (NaN, not a rotation), the rule
@@ -18,6 +23,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter, defaultdict
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -58,19 +64,27 @@ def estimate_dataset(
     template_cache: Path | None = None,
     progress: bool = True,
     desc: str = "estimate",
+    detections: Mapping[tuple[int, int], Sequence[Any]] | None = None,
+    detector: str = "rgbd-templates",
 ) -> EstimationRun:
     """Estimate every target of ``dataset`` (a ``sim_scenes.bop.BopDataset``) with ``estimator``.
 
     ``only_images``: restrict to these (scene_id, im_id); ``limit``: then keep the first N images.
+    ``masks``: "gt", "noisy" or "detector"; with "detector", ``detections`` maps (scene_id, im_id)
+    to ``waldo.detection.Detection``s (``tasks.detect.load_dataset_detections``), or when None the
+    ``detector`` runs on each image.
     """
     from sim_scenes.mesh_render import MeshRenderer
     from tasks.scoring.pose_checks import pose_problem, scale_problem
     from tasks.scoring.recall import ScoredPose
+    from waldo.detection import mask_iou, match_target
     from waldo.templates import TemplateSettings, prepare_object_model
     from waldo.types import NoEstimate, Observation
 
-    if masks not in ("gt", "noisy"):
-        raise TasksError(f"masks={masks!r}; choose 'gt' or 'noisy'")
+    if masks not in ("gt", "noisy", "detector"):
+        raise TasksError(f"masks={masks!r}; choose 'gt', 'noisy' or 'detector'")
+    if detections is not None and masks != "detector":
+        raise TasksError(f"detections apply only with masks='detector' (the masks are {masks!r})")
     if not 0.0 <= noise_level <= 1.0:
         raise TasksError(f"noise level {noise_level} is outside [0, 1]; 0 = clean masks, 1 = strongest corruption")
     if limit is not None and (isinstance(limit, bool) or int(limit) < 1):
@@ -99,6 +113,17 @@ def estimate_dataset(
     first_scale_warning = ""
     depth_checked: set[int] = set()
     n_instances = 0
+    mask_records: list[dict[str, Any]] = []
+    detection_times: list[float] = []
+    runner = None
+    if masks == "detector":
+        if detections is None:
+            from tasks.detect import DatasetDetector
+
+            runner = DatasetDetector(dataset, detector, template_cache, progress=progress)
+        candidates: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
+        for t in dataset.targets(targets):
+            candidates[(t.scene_id, t.im_id)][t.obj_id] = candidates[(t.scene_id, t.im_id)].get(t.obj_id, 0) + t.inst_count
 
     def miss(reason: str, where: str, warn: bool = False) -> None:
         reasons[reason] += 1
@@ -112,6 +137,16 @@ def estimate_dataset(
             K, _ = dataset.camera(scene_id, im_id)
             rgb = dataset.rgb(scene_id, im_id)
             depth_m = dataset.depth_m(scene_id, im_id)
+            image_detections: Sequence[Any] = ()
+            if masks == "detector":
+                if runner is not None:
+                    for obj_id in candidates[(scene_id, im_id)]:  # template preparation is not detection time
+                        runner.model(obj_id, renderer)
+                    found = runner.detect(scene_id, im_id, candidates[(scene_id, im_id)], renderer, rgb, depth_m)
+                    image_detections = found.detections
+                    detection_times.append(found.timings.total_s)
+                else:
+                    image_detections = detections.get((scene_id, im_id), ())  # type: ignore[union-attr]
             image_rows: list[tuple[int, Any]] = []
             image_time = 0.0
             for gt_id, inst in enumerate(dataset.gt(scene_id, im_id)):
@@ -127,10 +162,26 @@ def estimate_dataset(
                     )
                     prep_s[inst.obj_id] = time.perf_counter() - t0
                 mask = inst.mask_visib
+                where = f"scene {scene_id} image {im_id} gt {gt_id} (obj {inst.obj_id})"
+                detection_score = 1.0
                 if masks == "noisy":
                     mask = corrupt_mask(mask, np.random.default_rng([seed, scene_id, im_id, gt_id]), noise_level)
-                obs = Observation(rgb=rgb, depth_m=depth_m, K=K, mask=mask, obj_id=inst.obj_id, scene_id=scene_id, im_id=im_id)
-                where = f"scene {scene_id} image {im_id} gt {gt_id} (obj {inst.obj_id})"
+                    mask_records.append({"scene_id": scene_id, "im_id": im_id, "gt_id": gt_id, "obj_id": inst.obj_id,
+                                         "visib_fract": inst.visib_fract, "mask_iou": mask_iou(mask, inst.mask_visib)})
+                elif masks == "detector":
+                    match = match_target(image_detections, inst.obj_id, inst.mask_visib)
+                    mask_records.append({
+                        "scene_id": scene_id, "im_id": im_id, "gt_id": gt_id, "obj_id": inst.obj_id,
+                        "visib_fract": inst.visib_fract, "detected": match.detection is not None,
+                        "detection_score": None if match.detection is None else match.detection.score,
+                        "mask_iou": match.iou,
+                    })
+                    if match.detection is None:
+                        miss("not_detected", where)
+                        continue
+                    mask, detection_score = match.detection.mask, float(match.detection.score)
+                obs = Observation(rgb=rgb, depth_m=depth_m, K=K, mask=mask, obj_id=inst.obj_id,
+                                  detection_score=detection_score, scene_id=scene_id, im_id=im_id)
                 t0 = time.perf_counter()
                 try:
                     result = estimator.estimate(obs, models[inst.obj_id])
@@ -171,6 +222,10 @@ def estimate_dataset(
             for obj_id, est in image_rows:
                 rows.append(ScoredPose(scene_id, im_id, obj_id, float(est.score), est.R_cam_obj, est.t_cam_obj_mm, image_time))
     extra: dict[str, Any] = {}
+    if mask_records:
+        extra["masks"] = mask_records
+    if detection_times:
+        extra["detection_times_s"] = detection_times
     if scale_warnings:
         n = sum(scale_warnings.values())
         log.warning(

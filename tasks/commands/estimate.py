@@ -1,13 +1,19 @@
 """``waldo-bench estimate``: run an estimator over a BOP dataset and write a BOP results CSV.
 
     waldo-bench estimate --dataset DIR --method waldo|sam6d|vit-ransac [--weights PATH|random]
-                         [--masks gt|noisy] [--noise-level X] --out results.csv
+                         [--masks gt|noisy|detector] [--noise-level X] [--detections FILE] --out results.csv
 
 Every target instance (``--targets all`` by default, so the 0-10 % visibility decile is kept
 for UAR) is estimated from its ground-truth visible mask, or with ``--masks noisy`` from that
 mask corrupted by the paper's mask augmentations (dilation, box replacement, straight-line
 split, dropped regions; ``waldo.augment.corrupt_mask``) at severity ``--noise-level`` in [0, 1],
-standing in for an imperfect detector. One row per instance (its best-ranked estimate); the
+standing in for an imperfect detector. With ``--masks detector`` each target takes the best
+(highest-scored) detection of its object in its image, from ``--detections FILE`` (written by
+``waldo-bench detect`` on this dataset) or, without it, from running ``--detector`` (default
+``rgbd-templates``) on each image; a target with no detection is a miss with reason
+``not_detected``. Per target, ``<out>.masks.json`` keeps the mask the estimator got: detected or
+not, the detection score and its IoU with the ground-truth visible mask (with ``--masks noisy``,
+the corrupted mask's IoU). One row per instance (its best-ranked estimate); the
 ``time`` column is the image's total estimation time, template preparation excluded (it is done
 once per object and cached; the log reports it). Instances without an estimate (empty mask,
 no valid depth, an estimator that raised on that instance, an invalid pose such as NaN or a
@@ -51,7 +57,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--method", required=True, help=f"estimator: {', '.join(METHODS)}, fpfh-icp, or package.module:ClassName"
     )
     parser.add_argument("--weights", default=None, help="checkpoint .pt, or 'random' (untrained, smoke tests only)")
-    parser.add_argument("--masks", choices=("gt", "noisy"), default="gt", help="target masks: ground truth or corrupted")
+    parser.add_argument(
+        "--masks", choices=("gt", "noisy", "detector"), default="gt",
+        help="target masks: ground truth, corrupted ground truth, or a detector's (see --detections)",
+    )
+    parser.add_argument(
+        "--detections", type=Path, default=None,
+        help="detections JSON of `waldo-bench detect` on this dataset (needs --masks detector; default: run the detector)",
+    )
+    parser.add_argument("--detector", default="rgbd-templates", help="detector run when --masks detector has no --detections")
     parser.add_argument(
         "--noise-level", type=float, default=None, help="mask corruption severity in [0, 1] (default 0.5; needs --masks noisy)"
     )
@@ -62,6 +76,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--config", default=None, help="estimator config YAML/JSON (default: the method's preset)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
     parser.add_argument("--limit", type=int, default=None, help="only the first N images (for quick checks)")
+    parser.add_argument(
+        "--per-decile", type=int, default=None,
+        help="only the first N images of each requested visibility decile (score with the same --per-decile)",
+    )
     parser.add_argument("--template-cache", type=Path, default=None, help="template cache folder (default ~/.cache/waldo-bench)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     parser.set_defaults(handler=run)
@@ -91,6 +109,21 @@ def make_estimator(method: str, weights: str | None, config_path: str | None, se
     return WaldoEstimator(cfg, weights=weights, seed=seed)
 
 
+def _mask_summary(records: list[dict[str, Any]] | None) -> dict[str, Any] | None:
+    """Targets, how many got a detection, and the median mask IoU of those that did."""
+    if not records:
+        return None
+    import numpy as np
+
+    ious = [r["mask_iou"] for r in records if r.get("detected", True) and r.get("mask_iou") is not None]
+    return {
+        "targets": len(records),
+        "with_mask": sum(1 for r in records if r.get("detected", True)),
+        "median_mask_iou": float(np.median(ious)) if ious else None,
+        "mask_iou_at_least_0.5": sum(1 for v in ious if v >= 0.5),
+    }
+
+
 def run(args: argparse.Namespace) -> int:
     """Handler of ``waldo-bench estimate``."""
     import os
@@ -101,6 +134,8 @@ def run(args: argparse.Namespace) -> int:
         raise TasksError(f"--limit {args.limit}: expected a number of images >= 1 (leave it out for every image)")
     if args.noise_level is not None and args.masks != "noisy":
         raise TasksError(f"--noise-level {args.noise_level} applies only with --masks noisy (the masks are {args.masks!r})")
+    if args.detections is not None and args.masks != "detector":
+        raise TasksError(f"--detections {args.detections} applies only with --masks detector (the masks are {args.masks!r})")
     noise_level = 0.5 if args.noise_level is None else args.noise_level
     if not 0.0 <= noise_level <= 1.0:
         raise TasksError(f"--noise-level {noise_level} is outside [0, 1]; 0 = clean masks, 1 = strongest corruption")
@@ -122,11 +157,26 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     dataset = BopDataset(args.dataset, split=args.split)
+    detections = None
+    if args.masks == "detector":
+        from waldo.detection import DETECTOR_METHODS
+
+        if args.detector not in DETECTOR_METHODS:
+            raise TasksError(f"--detector {args.detector!r} is not a detector; choose one of {', '.join(DETECTOR_METHODS)}")
+        if args.detections is not None:
+            from tasks.detect import load_dataset_detections
+
+            detections = load_dataset_detections(args.detections, dataset)
+    if args.per_decile is not None and args.per_decile < 1:
+        raise TasksError(f"--per-decile {args.per_decile}: expected a number of images >= 1")
+    from tasks.estimation import images_per_decile
+
     estimator = make_estimator(args.method, args.weights, args.config, args.seed)
     cache_dir = args.template_cache / "templates" if args.template_cache else None
     run_ = estimate_dataset(
         dataset, estimator, targets=args.targets, masks=args.masks, noise_level=noise_level, seed=args.seed,
         limit=args.limit, template_cache=cache_dir, progress=not args.no_progress, desc=f"estimate {args.method}",
+        detections=detections, detector=args.detector, only_images=images_per_decile(dataset, args.per_decile),
     )
     rows, reasons, instance_times, prep_s = run_.rows, run_.no_estimate, run_.instance_times_s, run_.template_preparation_s
     images = range(run_.n_images)
@@ -140,7 +190,11 @@ def run(args: argparse.Namespace) -> int:
         "targets": args.targets,
         "masks": args.masks,
         "noise_level": noise_level if args.masks == "noisy" else 0.0,
+        "detections": None if args.detections is None else str(args.detections),
+        "detector": args.detector if args.masks == "detector" and args.detections is None else None,
+        "mask_summary": _mask_summary(run_.extra.get("masks")),
         "seed": args.seed,
+        "per_decile": args.per_decile,
         "images": len(images),
         "estimates": len(rows),
         "no_estimate": dict(reasons),
@@ -150,6 +204,8 @@ def run(args: argparse.Namespace) -> int:
         "config": config_to_dict(estimator.config) if hasattr(estimator, "config") else None,
     }
     write_text_atomic(Path(str(args.out) + ".config.json"), json.dumps(resolved, indent=2))
+    if run_.extra.get("masks"):
+        write_text_atomic(Path(str(args.out) + ".masks.json"), json.dumps(run_.extra["masks"], indent=1))
     log.info(
         "%d estimates over %d images written to %s (%d without estimate); median %.3f s per instance",
         len(rows), len(images), args.out, sum(reasons.values()), resolved["median_instance_time_s"] or float("nan"),

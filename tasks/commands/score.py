@@ -49,8 +49,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "occlusion: only each image's occlusion target (pair with `estimate --targets occlusion`)",
     )
     parser.add_argument("--split", default="test", help="dataset split folder (default: test)")
+    parser.add_argument(
+        "--per-decile", type=int, default=None,
+        help="score only the first N images of each requested visibility decile (the subset that "
+        "`detect --per-decile N` / `estimate --per-decile N` ran on)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(handler=run)
+
+
+class ImageSubset:
+    """A dataset seen through a subset of its images (``image_ids`` filtered; all else delegated)."""
+
+    def __init__(self, dataset: Any, keep: set[tuple[int, int]]) -> None:
+        self._dataset = dataset
+        self._keep = keep
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._dataset, name)
+
+    def scene_ids(self) -> list[int]:
+        return [s for s in self._dataset.scene_ids() if any(k[0] == s for k in self._keep)]
+
+    def image_ids(self, scene_id: int) -> list[int]:
+        return [i for i in self._dataset.image_ids(scene_id) if (scene_id, i) in self._keep]
+
+    def targets(self, preset: str = "bop19") -> list[Any]:
+        return [t for t in self._dataset.targets(preset) if (t.scene_id, t.im_id) in self._keep]
 
 
 def _fmt(value: float | None) -> str:
@@ -163,12 +188,20 @@ def run(args: argparse.Namespace) -> int:
         raise ResultsFormatError(f"{args.results}: results file does not exist")
     out = args.out if args.out is not None else default_scores_path(args.results, args.preset)
     check_output_path(out, args.overwrite)
-    dataset = BopDataset(args.dataset, split=args.split)
+    dataset: Any = BopDataset(args.dataset, split=args.split)
+    if args.per_decile is not None:
+        from tasks.errors import TasksError
+        from tasks.estimation import images_per_decile
+
+        if args.per_decile < 1:
+            raise TasksError(f"--per-decile {args.per_decile}: expected a number of images >= 1")
+        dataset = ImageSubset(dataset, images_per_decile(dataset, args.per_decile) or set())
     settings = {
         "dataset": str(args.dataset),
         "split": args.split,
         "results": str(args.results),
         "preset": args.preset,
+        "per_decile": args.per_decile,
     }
     start = time.perf_counter()
     if _is_detections_file(args.results):
