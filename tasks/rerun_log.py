@@ -53,6 +53,10 @@ _MAX_DEPTH_M = 3.0
 _VIRIDIS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64)
 
 
+#: Colours of the sensor factor levels in the per-instance plot.
+_FACTOR_RGB = {"depth_noise": (150, 100, 40), "mask_noise": (40, 150, 150)}
+
+
 @dataclass(frozen=True)
 class InstanceLog:
     """Everything logged for one (instance, method).
@@ -64,8 +68,8 @@ class InstanceLog:
     fields (rgb ... ``visib_fract``) are read from the first item of a scene. ``metrics``:
     e.g. ``correctness``, ``mssd_mm``, ``mspd_px``, ``vsd`` (shown in the label); ``pick``:
     the sweep's pick record (``success``, ``reason``, ...). ``factors``: the sweep cell's factor
-    values (``distractors``, ``depth_noise``, ``mask_noise``), shown in the label and plotted
-    under ``metrics/factors``; ``depth_m`` is then the depth the estimator saw.
+    values (``distractors``, ``depth_noise``, ``mask_noise``), shown in the label, the sensor
+    levels also plotted under ``metrics/factors``; ``depth_m`` is then the depth the estimator saw.
     """
 
     instance_index: int
@@ -252,8 +256,9 @@ class SweepRecorder:
         if scene.visib_fract is not None:
             self._scalar(f"{bp.METRICS}/visibility", float(scene.visib_fract), (90, 90, 90), "visibility", points=False)
         for name, value in scene.factors.items():
-            if value is not None:
-                self._scalar(f"{bp.METRICS}/factors/{name}", float(value), (140, 90, 40), name, points=True)
+            # the sensor levels (0-1 scale) beside visibility and correctness; clutter counts are in the label
+            if value is not None and name in _FACTOR_RGB:
+                self._scalar(f"{bp.METRICS}/factors/{name}", float(value), _FACTOR_RGB[name], name, points=True)
 
         for item in items:
             method = item.method
