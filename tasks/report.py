@@ -30,13 +30,18 @@ import matplotlib
 matplotlib.use("Agg")  # headless; must precede pyplot
 import matplotlib.pyplot as plt  # noqa: E402
 
-__all__ = ["DECILE_LABELS", "factor_report", "markdown_report", "write_plots"]
+__all__ = ["DECILE_LABELS", "factor_report", "level_text", "markdown_report", "write_plots"]
 
 DECILE_LABELS = [f"{10 * d}-{10 * (d + 1)}%" for d in range(10)]
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
     return "–" if value is None else f"{value:.{digits}f}"
+
+
+def level_text(value: Any) -> str:
+    """A factor level as text (numbers compactly, mask sources as they are)."""
+    return f"{value:g}" if isinstance(value, int | float) else str(value)
 
 
 def _signed(d: dict[str, Any] | None) -> str:
@@ -50,6 +55,7 @@ FACTOR_TITLES = {
     "depth_noise": "depth noise (0 = exact, 1 = default sensor model)",
     "mask_noise": "mask noise (corruption severity; 0 = ground-truth mask)",
     "distractors": "clutter (distractor objects per scene)",
+    "masks": "mask source (gt = ground-truth visible mask, detector = rgbd-templates)",
 }
 
 
@@ -70,28 +76,46 @@ def factor_report(summary: dict[str, Any]) -> str:
                 if m is None:
                     continue
                 pick = (m.get("pick") or {}).get("success_rate")
-                levels = " | ".join(f"{c['factors'][k]:g}" for k in swept)
+                levels = " | ".join(level_text(c["factors"][k]) for k in swept)
                 lines.append(f"| {name} | {levels} | {_fmt(m.get('uar'))} | {_fmt(m.get('ar'))} | {_fmt(pick, 2)} | {m['n_instances']} |")
+    det_rows = [(c, name, m["detection"]) for c in cells for name, m in c["methods"].items() if m.get("detection")]
+    if det_rows:
+        c0, name0, _ = det_rows[0]
+        lines += ["", "## Detector masks: detection recall per visibility decile", "",
+                  "A target counts as detected when its object's best detection overlaps its visible mask with IoU >= 0.5 "
+                  "(the detection every method then used; targets without a detection are misses, `not_detected`).", "",
+                  "| cell | targets | recall | not detected | median IoU | " + " | ".join(DECILE_LABELS) + " |",
+                  "|" + "---|" * (5 + len(DECILE_LABELS))]
+        seen_cells = set()
+        for c, _name, d in det_rows:
+            key = tuple(sorted(c["factors"].items()))
+            if key in seen_cells:
+                continue  # every method of a cell saw the same detections
+            seen_cells.add(key)
+            label = ", ".join(f"{k} {level_text(v)}" for k, v in c["factors"].items() if k != "masks")
+            per = " | ".join(_fmt(None if x is None else x["recall_iou50"], 2) for x in d["per_decile"])
+            lines.append(f"| {label} | {d['count']} | {_fmt(d['recall_iou50'], 2)} | {d['not_detected']} | {_fmt(d['median_iou'], 2)} | {per} |")
     for factor, fs in summary.get("factors", {}).items():
         levels = fs["levels"]
-        others = ", ".join(f"{k} {v:g}" for k, v in base.items() if k != factor)
+        others = ", ".join(f"{k} {level_text(v)}" for k, v in base.items() if k != factor)
         lines += ["", f"## By {FACTOR_TITLES.get(factor, factor)}", "",
                   f"Other factors at their base levels ({others}). Differences are paired (the same instances at both "
-                  f"levels), per requested decile averaged like UAR, against level {fs['base_level']:g}; "
+                  f"levels), per requested decile averaged like UAR, against level {level_text(fs['base_level'])}; "
                   "[95 % bootstrap interval].", ""]
-        head = " / ".join(f"{lv:g}" for lv in levels)
+        head = " / ".join(level_text(lv) for lv in levels)
         lines += [f"| method | UAR at {factor} = {head} | pick at {head} |",
                   "|---|" + "---|" * 2]
         for name, fm in fs["methods"].items():
             uars = " / ".join(_fmt(lv["uar"]) for lv in fm["per_level"])
             picks = " / ".join(_fmt(lv["pick_success"], 2) for lv in fm["per_level"])
             lines.append(f"| {name} | {uars} | {picks} |")
-        lines += ["", f"| method | {factor} | ΔUAR vs {fs['base_level']:g} [95 % CI] | Δpick [95 % CI] | pairs |", "|---|---|---|---|---|"]
+        lines += ["", f"| method | {factor} | ΔUAR vs {level_text(fs['base_level'])} [95 % CI] | Δpick [95 % CI] | pairs |",
+                  "|---|---|---|---|---|"]
         for name, fm in fs["methods"].items():
             for d in fm["paired_vs_base"]:
                 if d["level"] == fs["base_level"]:
                     continue
-                lines.append(f"| {name} | {d['level']:g} | {_signed(d)} | {_signed(d.get('pick'))} | {d['n_pairs']} |")
+                lines.append(f"| {name} | {level_text(d['level'])} | {_signed(d)} | {_signed(d.get('pick'))} | {d['n_pairs']} |")
     return "\n".join(lines) + ("\n" if lines else "")
 
 
@@ -206,7 +230,8 @@ def _factor_plots(factor: str, fs: dict[str, Any], out: Path) -> list[Path]:
         fm = fs["methods"][name]
         ys = [lv["uar"] for lv in fm["per_level"]]
         base_uar = next((lv["uar"] for lv in fm["per_level"] if lv["level"] == fs["base_level"]), None)
-        pts = [(x, y, d) for x, y, d in zip(levels, ys, fm["paired_vs_base"], strict=True) if y is not None]
+        xs = levels if all(isinstance(v, int | float) for v in levels) else list(range(len(levels)))
+        pts = [(x, y, d) for x, y, d in zip(xs, ys, fm["paired_vs_base"], strict=True) if y is not None]
         if not pts:
             continue
         err = None
@@ -218,10 +243,11 @@ def _factor_plots(factor: str, fs: dict[str, Any], out: Path) -> list[Path]:
     ax.set_xlabel(FACTOR_TITLES.get(factor, factor))
     ax.set_ylabel("UAR")
     ax.set_ylim(0, 1)
-    ax.set_xticks(levels)
+    ax.set_xticks(range(len(levels)) if not all(isinstance(v, int | float) for v in levels) else levels,
+                  [level_text(v) for v in levels])
     ax.grid(alpha=0.3)
     ax.legend()
-    ax.set_title(f"UAR by {factor} (bars: paired 95 % interval vs level {fs['base_level']:g})")
+    ax.set_title(f"UAR by {factor} (bars: paired 95 % interval vs level {level_text(fs['base_level'])})")
     fig.tight_layout()
     paths = [out / f"uar_by_{factor}.png"]
     fig.savefig(paths[-1], dpi=110)
@@ -232,7 +258,7 @@ def _factor_plots(factor: str, fs: dict[str, Any], out: Path) -> list[Path]:
     for ax, name in zip(axes[0], names, strict=True):
         grid = np.array([[np.nan if v is None else v for v in row] for row in fs["methods"][name]["decile_ar"]], dtype=float)
         image = ax.imshow(grid.T, origin="lower", aspect="auto", vmin=0, vmax=1, cmap="viridis")
-        ax.set_xticks(range(len(levels)), [f"{lv:g}" for lv in levels])
+        ax.set_xticks(range(len(levels)), [level_text(lv) for lv in levels])
         ax.set_yticks(range(10), DECILE_LABELS, fontsize=7)
         ax.set_xlabel(factor)
         ax.set_title(name)

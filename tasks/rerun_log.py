@@ -386,7 +386,8 @@ class SweepRecorder:
     def _label(self, items: Sequence[InstanceLog]) -> str:
         scene = items[0]
         title = " · ".join(x for x in (scene.instance_id, scene.model_name) if x) or f"instance {scene.instance_index}"
-        factors = " · ".join(f"{k} **{v:g}**" for k, v in scene.factors.items() if v is not None)
+        factors = " · ".join(f"{k} **{v:g}**" if isinstance(v, int | float) else f"{k} **{v}**"
+                             for k, v in scene.factors.items() if v is not None)
         lines = [f"### {title}", "", f"visibility **{_fmt(scene.visib_fract)}** · instance step {scene.instance_index}"
                  + (f" · {factors}" if factors else ""), "",
                  "| method | status | correctness | MSSD mm | MSPD px | VSD | pick |", "|---|---|---|---|---|---|---|"]

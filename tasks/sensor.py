@@ -8,6 +8,9 @@ One place turns the sweeps' and the environments' sensor factors into an observa
   default sensor; other levels scale its noise and dropout linearly (``DepthNoiseModel.at_level``).
 * ``mask_noise``: 0 = the ground-truth visible mask; s > 0 = ``waldo.augment.corrupt_mask`` at
   severity s (the paper's corruptions standing in for an imperfect detector), in [0, 1].
+* ``masks``: where the target's mask comes from: ``gt`` (the visible mask, with ``mask_noise``)
+  or ``detector`` (the best ``rgbd-templates`` detection of the target's object in the sensed
+  RGB-D image, ``waldo.detection``; the sweep runs it, ``apply_sensor`` leaves the mask to it).
 
 Randomness: each factor draws from its own stream seeded by the scene seed alone, the same at
 every level, so two levels of one scene differ by the level only (common random numbers: the
@@ -23,7 +26,10 @@ import numpy as np
 
 from tasks.errors import TasksError
 
-__all__ = ["SensorFactors", "apply_sensor", "DEPTH_STREAM", "MASK_STREAM"]
+__all__ = ["SensorFactors", "apply_sensor", "DEPTH_STREAM", "MASK_STREAM", "MASK_SOURCES"]
+
+#: Where a target's mask comes from.
+MASK_SOURCES = ("gt", "detector")
 
 #: Stream ids mixed with the scene seed: the noise never shares a generator with the scene.
 DEPTH_STREAM = 0xD1
@@ -37,8 +43,11 @@ class SensorFactors:
 
     depth_noise: float = 0.0
     mask_noise: float = 0.0
+    masks: str = "gt"
 
     def __post_init__(self) -> None:
+        if self.masks not in MASK_SOURCES:
+            raise TasksError(f"masks={self.masks!r}: choose one of {list(MASK_SOURCES)}")
         try:
             dn, mn = float(self.depth_noise), float(self.mask_noise)
         except (TypeError, ValueError) as exc:
@@ -49,12 +58,14 @@ class SensorFactors:
             raise TasksError(f"depth_noise={self.depth_noise!r}: expected a level >= 0 (0 = exact depth, 1 = the default sensor)")
         if not (math.isfinite(mn) and 0.0 <= mn <= 1.0):
             raise TasksError(f"mask_noise={self.mask_noise!r}: expected a severity in [0, 1] (0 = ground-truth mask)")
+        if mn > 0 and self.masks != "gt":
+            raise TasksError(f"mask_noise={mn} corrupts the ground-truth mask; it does not combine with masks={self.masks!r}")
         object.__setattr__(self, "depth_noise", dn)
         object.__setattr__(self, "mask_noise", mn)
 
     @property
     def exact(self) -> bool:
-        return self.depth_noise == 0.0 and self.mask_noise == 0.0
+        return self.depth_noise == 0.0 and self.mask_noise == 0.0 and self.masks == "gt"
 
 
 def apply_sensor(

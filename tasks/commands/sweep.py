@@ -40,6 +40,10 @@ def register(subparsers: Any) -> None:
         help="mask corruption severities in [0, 1], e.g. 0,0.5: 0 the ground-truth visible mask (default 0)",
     )
     p.add_argument(
+        "--masks", metavar="SOURCE[,SOURCE]",
+        help="target mask source: gt (ground-truth visible mask, default), detector (rgbd-templates detections), or gt,detector",
+    )
+    p.add_argument(
         "--mesh", action="append", default=None, metavar="PATH[:UNIT]",
         help="add a custom OBJ/STL/PLY mesh to the target pool (unit mm|cm|m, default mm); repeatable; --objects can name it",
     )
@@ -69,6 +73,7 @@ def _run(args: argparse.Namespace) -> int:
         "distractors": args.distractors,
         "depth_noise": args.depth_noise,
         "mask_noise": args.mask_noise,
+        "masks": args.masks,
         "width": args.width,
         "height": args.height,
         "workers": args.workers,
@@ -88,13 +93,15 @@ def _run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     print()
-    base = ", ".join(f"{k} {v:g}" for k, v in summary.get("base_factors", {}).items())
+    from tasks.report import level_text
+
+    base = ", ".join(f"{k} {level_text(v)}" for k, v in summary.get("base_factors", {}).items())
     for name, m in summary["methods"].items():
         print(f"{name:>12}: UAR {m['uar']:.3f}  AR {m['ar']:.3f}  ({m['n_instances']} instances; {base})")
     for factor, fs in summary.get("factors", {}).items():
         for name, fm in fs["methods"].items():
             cells = "  ".join(
-                f"{lv['level']:g}: {'-' if lv['uar'] is None else format(lv['uar'], '.3f')}" for lv in fm["per_level"]
+                f"{level_text(lv['level'])}: {'-' if lv['uar'] is None else format(lv['uar'], '.3f')}" for lv in fm["per_level"]
             )
             print(f"{name:>12}: UAR by {factor}  {cells}")
     if summary.get("oracle_pick"):

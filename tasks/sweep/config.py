@@ -28,7 +28,7 @@ ORACLE = "oracle"
 #: Clutter objects of a scene when the sweep does not say (the level whose keys carry no tag).
 DEFAULT_DISTRACTORS = 3
 #: The factors a sweep crosses with the deciles, in the order of a record key's tags.
-FACTORS = ("distractors", "depth_noise", "mask_noise")
+FACTORS = ("distractors", "depth_noise", "mask_noise", "masks")
 
 
 def decile_band(decile: int) -> tuple[float, float]:
@@ -79,7 +79,8 @@ class SweepConfig:
     Factors, each a tuple of levels crossed with the deciles into a grid:
         distractors: clutter objects per scene; depth_noise: depth-noise level (0 = exact, 1 =
         the default sensor model, linear in between and beyond); mask_noise: mask corruption
-        severity in [0, 1] (0 = ground-truth visible mask).
+        severity in [0, 1] (0 = ground-truth visible mask); masks: the mask source, ``gt`` or
+        ``detector`` (``rgbd-templates`` detections; mask noise applies to ``gt`` only).
     grasp_planner: ``package.module:function`` with ``grasp_from_pose``'s signature, replacing it.
     workers: processes or Ray actors (each builds its own renderers and estimators).
     executor: ``local`` (this machine's processes) or ``ray`` (actors on a Ray cluster at
@@ -98,6 +99,7 @@ class SweepConfig:
     distractors: tuple[int, ...] = (DEFAULT_DISTRACTORS,)
     depth_noise: tuple[float, ...] = (0.0,)
     mask_noise: tuple[float, ...] = (0.0,)
+    masks: tuple[str, ...] = ("gt",)
     meshes: tuple[str, ...] = ()
     natural: bool = False
     width: int = 640
@@ -117,6 +119,14 @@ class SweepConfig:
         object.__setattr__(self, "depth_noise", parse_levels("depth_noise", self.depth_noise))
         object.__setattr__(self, "mask_noise", parse_levels("mask_noise", self.mask_noise))
         object.__setattr__(self, "meshes", tuple(_absolute_mesh(m) for m in self.meshes))
+        from tasks.sensor import MASK_SOURCES
+
+        masks = [self.masks] if isinstance(self.masks, str) else list(self.masks)
+        masks = [m.strip() for v in masks for m in str(v).split(",") if m.strip()]
+        bad_sources = sorted(set(masks) - set(MASK_SOURCES))
+        if bad_sources or not masks:
+            raise TasksError(f"masks {bad_sources or masks}: choose from {list(MASK_SOURCES)} (comma-separated for both)")
+        object.__setattr__(self, "masks", tuple(m for m in MASK_SOURCES if m in masks))
         bad = [m for m in self.mask_noise if m > 1.0]
         if bad:
             raise TasksError(f"mask_noise levels {bad}: a corruption severity lies in [0, 1]")

@@ -7,8 +7,8 @@ request and its scene seed are the same at every factor level. Clutter levels ch
 seed and target; the sensor factors (``depth_noise``, ``mask_noise``) are applied to one rendered
 scene, which is therefore generated (and physics-settled) once for all of their levels.
 
-Record key: ``<instance_id>[/x<distractors>][/dn<depth>][/mn<mask>]/<method>``, a tag only where
-the level differs from the default (3 distractors, exact depth, ground-truth mask), so a sweep
+Record key: ``<instance_id>[/x<distractors>][/dn<depth>][/mn<mask>][/det]/<method>``, a tag only
+where the level differs from the default (3 distractors, exact depth, ground-truth mask), so a sweep
 with the defaults keeps the keys earlier versions wrote. The oracle's pick does not depend on
 the sensor: its key has the scene tags only.
 """
@@ -85,6 +85,8 @@ def record_key(task: InstanceTask, cell: SensorFactors | None, method: str) -> s
             parts.append(f"dn{_tag(cell.depth_noise)}")
         if cell.mask_noise:
             parts.append(f"mn{_tag(cell.mask_noise)}")
+        if cell.masks != "gt":
+            parts.append("det")
     return "/".join([*parts, method])
 
 
@@ -94,6 +96,7 @@ def factor_values(task: InstanceTask, cell: SensorFactors | None) -> dict[str, A
         "distractors": task.distractors,
         "depth_noise": None if cell is None else cell.depth_noise,
         "mask_noise": None if cell is None else cell.mask_noise,
+        "masks": None if cell is None else cell.masks,
     }
 
 
@@ -123,8 +126,12 @@ def plan_instances(config: SweepConfig, pool: Sequence[str]) -> list[InstanceTas
 
 
 def sensor_cells(config: SweepConfig) -> list[SensorFactors]:
-    """The sensor grid, depth-noise major: every (depth_noise, mask_noise) pair."""
-    return [SensorFactors(dn, mn) for dn, mn in itertools.product(config.depth_noise, config.mask_noise)]
+    """The sensor grid, depth-noise major: every (depth_noise, mask_noise, masks) triple that
+    exists (mask noise corrupts ground-truth masks only: a detector cell has mask noise 0)."""
+    cells = []
+    for dn, src in itertools.product(config.depth_noise, config.masks):
+        cells += [SensorFactors(dn, mn, src) for mn in (config.mask_noise if src == "gt" else (0.0,))]
+    return cells
 
 
 def work_items(config: SweepConfig, tasks: Sequence[InstanceTask], done: Any) -> list[WorkItem]:

@@ -21,7 +21,7 @@ __all__ = ["summarize_records", "paired_difference", "base_levels", "BOOTSTRAP_R
 
 BOOTSTRAP_RESAMPLES = 2000
 #: The level each factor is compared against, when the sweep has it.
-_PREFERRED_BASE = {"distractors": DEFAULT_DISTRACTORS, "depth_noise": 0.0, "mask_noise": 0.0}
+_PREFERRED_BASE = {"distractors": DEFAULT_DISTRACTORS, "depth_noise": 0.0, "mask_noise": 0.0, "masks": "gt"}
 
 
 def _instance_score(rec: Mapping[str, Any], im_id: int) -> Any:
@@ -65,6 +65,29 @@ def _pick_summary(recs: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
     return {"count": len(picks), "success_rate": float(np.mean([r["pick"]["success"] for r in picks])), "per_decile": per_decile}
 
 
+def _detection_summary(recs: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+    """Detector masks: recall (a detection with mask IoU >= 0.5 against the visible mask) overall
+    and per achieved decile, and how many targets had no detection at all (None: GT masks)."""
+    det = [r for r in recs if r.get("detection") is not None]
+    if not det:
+        return None
+
+    def hit(r: Mapping[str, Any]) -> bool:
+        return (r["detection"].get("iou") or 0.0) >= 0.5
+
+    per_decile: list[dict[str, Any] | None] = []
+    for d in range(N_DECILES):
+        sel = [r for r in det if r["achieved_decile"] == d]
+        per_decile.append(None if not sel else {"count": len(sel), "recall_iou50": float(np.mean([hit(r) for r in sel]))})
+    return {
+        "count": len(det),
+        "recall_iou50": float(np.mean([hit(r) for r in det])),
+        "not_detected": sum(r["detection"].get("score") is None for r in det),
+        "median_iou": float(np.median([r["detection"].get("iou") or 0.0 for r in det])),
+        "per_decile": per_decile,
+    }
+
+
 def _method_summary(recs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     from tasks.scoring import summarize
 
@@ -81,6 +104,7 @@ def _method_summary(recs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                        for d in js["per_decile"]],
         "empty_deciles": js["empty_deciles"],
         "pick": _pick_summary(recs),
+        "detection": _detection_summary(recs),
         "latency_s": None if not latencies else {"median": float(np.median(latencies)), "p90": float(np.percentile(latencies, 90))},
     }
 
@@ -89,8 +113,11 @@ def _factors_of(rec: Mapping[str, Any]) -> dict[str, Any]:
     """A record's factors; records of versions before factors were exact-sensor, 3-distractor ones."""
     f = rec.get("factors")
     if f is None:
-        return {"distractors": DEFAULT_DISTRACTORS, "depth_noise": 0.0, "mask_noise": 0.0}
-    return {k: f.get(k) for k in FACTORS}
+        return dict(_PREFERRED_BASE)
+    out = {k: f.get(k) for k in FACTORS}
+    if out["masks"] is None and out["depth_noise"] is not None:  # written before the mask source was a factor
+        out["masks"] = "gt"
+    return out
 
 
 def _cell(f: Mapping[str, Any]) -> tuple[Any, ...]:

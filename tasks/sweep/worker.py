@@ -123,16 +123,26 @@ class InstanceRunner:
         for cell, methods in item.cells:
             depth_m, mask = apply_sensor(obs["depth"], obs["mask"], cell, scene_seed)
             sensed = {**obs, "depth": depth_m, "mask": mask}
+            detection = None
+            if cell.masks == "detector" and any(m != ORACLE for m in methods):
+                detection = self._detect(sensed, frame, obj_id)
+                sensed["mask"] = detection.pop("mask")
             cell_logs = []
             for method in methods:
                 oracle = method == ORACLE
                 if oracle:
                     R, t, score, status, reason, timings, est_extra = target.R_cam_obj, target.t_cam_obj_mm, 1.0, "ok", "", {}, {}
+                elif detection is not None and sensed["mask"] is None:
+                    R, t, score, status, reason, timings, est_extra = (
+                        None, None, None, "not_detected", "the detector found no instance of the target's object", {}, {})
                 else:
                     R, t, score, status, reason, timings, est_extra = self._estimate(method, sensed, model, obj_id)
                 rec = {**base, "key": record_key(task, None if oracle else cell, method), "method": method,
                        "factors": factor_values(task, None if oracle else cell), "status": status, "reason": reason,
                        "timings_s": timings}
+                if detection is not None and not oracle:
+                    rec["detection"] = {k: v for k, v in detection.items() if k != "detect_s"}
+                    rec["timings_s"] = {**timings, "detect": detection["detect_s"]}
                 if R is not None:
                     rec.update(self._score(R, t, score, frame, obj_id))
                 else:
@@ -150,6 +160,23 @@ class InstanceRunner:
             if cell_logs:
                 logs.append((cell, cell_logs))
         return records, logs
+
+    def _detect(self, sensed: Mapping[str, Any], frame: Any, obj_id: int) -> dict[str, Any]:
+        """The target's mask from ``rgbd-templates`` on the sensed image: the best detection of its
+        object among the scene's objects (the candidates a BOP targets list names), chosen without
+        the ground truth; returns mask (None: not detected), score, IoU with the GT visible mask, time."""
+        from waldo.detection import detect_image, match_target
+
+        t0 = time.perf_counter()
+        ids = [int(inst.obj_id) for inst in frame.instances]
+        counts = {i: ids.count(i) for i in set(ids)}
+        models = {i: self.object_model(i) for i in sorted(counts)}
+        detections = detect_image(sensed["rgb"], sensed["depth"], sensed["K"], models, counts)
+        match = match_target(detections, obj_id, np.asarray(frame.target.mask_visib, dtype=bool))
+        det = match.detection
+        return {"mask": None if det is None else np.asarray(det.mask, dtype=bool),
+                "score": None if det is None else float(det.score), "iou": match.iou,
+                "detections": len(detections), "detect_s": time.perf_counter() - t0}
 
     def _estimate(self, method: str, obs: Mapping[str, Any], model: Any, obj_id: int) -> tuple:
         from waldo.errors import WaldoError

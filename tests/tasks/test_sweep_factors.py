@@ -101,7 +101,7 @@ def test_grid_is_paired_keyed_and_resumes_to_the_same_records(tmp_path):
     summary = run_sweep(grid, full, progress=False)
     recs = _records(full)
     assert len(recs) == 2 * 2 * 2 and len({r["key"] for r in recs}) == len(recs)
-    assert all(set(r["factors"]) == {"depth_noise", "mask_noise", "distractors"} for r in recs)
+    assert all(set(r["factors"]) == {"depth_noise", "mask_noise", "distractors", "masks"} for r in recs)
     by_instance = {}
     for r in recs:
         by_instance.setdefault(r["instance_id"], []).append(r)
@@ -161,3 +161,22 @@ def test_custom_mesh_joins_the_pool_and_objects_can_name_it(tmp_path):
     assert summary["methods"][USER_ESTIMATOR]["n_instances"] == 1
     saved = json.loads((out / "sweep_config.json").read_text())
     assert saved["meshes"] == [f"{mesh_path.resolve()}:mm"]
+
+
+def test_detector_masks_are_a_mask_source_beside_the_ground_truth(tmp_path):
+    out = tmp_path / "det"
+    cfg = {**SMALL, "width": 320, "height": 240}
+    summary = run_sweep(SweepConfig(deciles=(9,), per_decile=1, masks=("gt", "detector"), distractors=(1,), **cfg),
+                        out, progress=False)
+    recs = {r["key"]: r for r in _records(out)}
+    gt, det = recs[f"d9-i000/x1/{USER_ESTIMATOR}"], recs[f"d9-i000/x1/det/{USER_ESTIMATOR}"]
+    assert gt["factors"]["masks"] == "gt" and "detection" not in gt
+    assert det["factors"]["masks"] == "detector" and det["status"] in ("ok", "not_detected")
+    assert 0.0 <= det["detection"]["iou"] <= 1.0 and det["timings_s"]["detect"] > 0
+    cell = next(c for c in summary["cells"] if c["factors"]["masks"] == "detector")
+    assert cell["methods"][USER_ESTIMATOR]["detection"]["count"] == 1
+    assert "detection recall per visibility decile" in (out / "results.md").read_text()
+    with pytest.raises(TasksError, match="does not combine"):
+        SensorFactors(mask_noise=0.5, masks="detector")
+    with pytest.raises(TasksError, match="choose from"):
+        SweepConfig(methods=("fpfh-icp",), masks=("sam",))
