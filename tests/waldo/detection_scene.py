@@ -57,6 +57,17 @@ def _bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     return (int(cols.min()), int(rows.min()), int(np.ptp(cols) + 1), int(np.ptp(rows) + 1))
 
 
+def table_only(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """RGB and depth (m) of the bare table: nothing stands on it."""
+    rng = np.random.default_rng(seed)
+    n = table_normal()
+    cols, rows = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    rays = np.stack([(cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1], np.ones_like(cols)], axis=-1)
+    t = float(n @ np.array([0.0, 0.0, 600.0])) / (rays @ n)
+    depth = np.where(t > 0, t / 1000.0, 0.0).astype(np.float32)
+    return np.clip(140 + rng.normal(0, 10, size=(H, W, 3)), 0, 255).astype(np.uint8), depth
+
+
 def table_scene(renderer, seed: int = 0, box_offset_mm: float = 95.0) -> Scene:
     """Can (obj 1) and box (obj 2) side by side on the table, 600 mm from the camera."""
     rng = np.random.default_rng(seed)

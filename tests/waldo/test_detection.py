@@ -3,7 +3,7 @@ identification of the right object for each region, and the per-target match."""
 
 import numpy as np
 import pytest
-from detection_scene import K, table_normal, table_scene
+from detection_scene import K, table_normal, table_only, table_scene
 
 from waldo.detection import Detection, detect_image, mask_iou, match_target
 from waldo.detection.proposals import ProposalSettings, fit_support_plane, oversegment, point_map_mm
@@ -97,3 +97,10 @@ def test_bad_input_is_named(scene_and_models):
     bare = type(models[1])(**{**models[1].__dict__, "templates": (), "mesh_hash": "bare"})
     with pytest.raises(ModelError, match="no templates"):
         detect_image(scene.frame.rgb, scene.frame.depth_m, K, [bare])
+
+
+def test_a_bare_table_gives_no_detection(scene_and_models):
+    _, models = scene_and_models
+    rgb, depth_m = table_only()
+    assert not oversegment(rgb, depth_m, K).foreground.any()
+    assert detect_image(rgb, depth_m, K, models) == []

@@ -276,9 +276,9 @@ def oversegment(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, settings: P
     cuts = _depth_cuts(points[..., 2], settings)
     n_comp, comp = cv2.connectedComponents((fg & ~cuts).astype(np.uint8), connectivity=4)
     comp = comp.astype(np.int32) - 1  # background 0 -> -1
-    sizes = np.bincount(comp[comp >= 0], minlength=max(n_comp - 1, 0))
-    small = sizes < settings.min_component_px
-    comp = np.where((comp >= 0) & ~small[np.maximum(comp, 0)], comp, -1)
+    if n_comp > 1:
+        small = np.bincount(comp[comp >= 0], minlength=n_comp - 1) < settings.min_component_px
+        comp = np.where((comp >= 0) & ~small[np.maximum(comp, 0)], comp, -1)
     # cut pixels of the foreground join the nearest component (they are the far side of an edge)
     comp = np.where(fg, _fill_from_nearest(comp, fg & cuts), -1)
     t2 = time.perf_counter()
