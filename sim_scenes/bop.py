@@ -62,7 +62,9 @@ __all__ = [
     "TARGET_PRESETS",
     "Target",
     "ModelEntry",
+    "EncodedFrame",
     "BopWriter",
+    "encode_frame",
     "BopDataset",
     "write_bop_dataset",
     "write_json_atomic",
@@ -260,6 +262,170 @@ def _model_info_from_json(obj_id: int, entry: Any, path: Path, name: str) -> Mod
 
 
 # --------------------------------------------------------------------------------------------
+# Frames encoded for writing
+
+
+@dataclass(frozen=True)
+class EncodedFrame:
+    """One image ready to be written: its PNG files and BOP index entries, no I/O done.
+
+    Made by ``encode_frame`` wherever the frame was rendered (a worker process or actor), so
+    the PNG encoding runs there and only bytes reach the single writer (``BopWriter.write_encoded``).
+    """
+
+    scene_id: int
+    im_id: int
+    depth_scale_mm: float
+    rgb_png: bytes
+    depth_png: bytes
+    mask_pngs: tuple[tuple[bytes, bytes], ...]  # per gt_id: (mask, mask_visib)
+    camera: dict[str, Any]  # scene_camera.json entry
+    gt: list[dict[str, Any]]  # scene_gt.json entry
+    gt_info: list[dict[str, Any]]  # scene_gt_info.json entry
+    occlusion: dict[str, Any]  # scene_occlusion.json entry
+    sensor: dict[str, Any]  # camera.json, written with the dataset's first image
+
+    @property
+    def obj_ids(self) -> tuple[int, ...]:
+        return tuple(int(g["obj_id"]) for g in self.gt)
+
+
+def encode_frame(
+    scene_id: int,
+    im_id: int,
+    frame: Frame,
+    depth_scale_mm: float = DEFAULT_DEPTH_SCALE_MM,
+    requested_visibility: tuple[float, float] | None = None,
+    extra_meta: Mapping[str, Any] | None = None,
+) -> EncodedFrame:
+    """Check a frame and encode everything ``BopWriter`` writes for it (PNG bytes, index entries).
+
+    ``requested_visibility`` is the occlusion band asked of the generator; ``extra_meta``
+    (JSON-able, deterministic) is stored with the image's occlusion record.
+    """
+    if scene_id <= 0 or im_id < 0:
+        raise BopFormatError(f"scene_id={scene_id}, im_id={im_id}: expected scene_id >= 1 and im_id >= 0")
+    if not (math.isfinite(depth_scale_mm) and depth_scale_mm > 0):
+        raise BopFormatError(f"depth_scale_mm={depth_scale_mm}: expected a positive number (e.g. 0.1)")
+    depth_scale_mm = float(depth_scale_mm)
+    _check_frame(frame, scene_id, im_id)
+    sdir = Path("test") / _scene_dir_name(scene_id)  # only for error messages
+    name = f"{im_id:06d}"
+    rgb_png = _encode_png(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), sdir / "rgb" / f"{name}.png")
+    depth_png = _encode_png(_depth_png(frame.depth_m, depth_scale_mm, scene_id, im_id), sdir / "depth" / f"{name}.png")
+    masks = []
+    for gt_id, inst in enumerate(frame.instances):
+        mask_name = f"{name}_{gt_id:06d}.png"
+        masks.append(
+            (
+                _encode_png(inst.mask_full.astype(np.uint8) * 255, sdir / "mask" / mask_name),
+                _encode_png(inst.mask_visib.astype(np.uint8) * 255, sdir / "mask_visib" / mask_name),
+            )
+        )
+    T_cam_world = invert_T(np.asarray(frame.T_world_cam, dtype=np.float64))
+    K = np.asarray(frame.K, dtype=np.float64)
+    camera = {
+        "cam_K": K.reshape(9).tolist(),
+        "depth_scale": depth_scale_mm,
+        "cam_R_w2c": T_cam_world[:3, :3].reshape(9).tolist(),
+        "cam_t_w2c": T_cam_world[:3, 3].tolist(),
+    }
+    gt = [
+        {
+            "obj_id": int(inst.obj_id),
+            "cam_R_m2c": np.asarray(inst.R_cam_obj, dtype=np.float64).reshape(9).tolist(),
+            "cam_t_m2c": np.asarray(inst.t_cam_obj_mm, dtype=np.float64).reshape(3).tolist(),
+        }
+        for inst in frame.instances
+    ]
+    gt_info = [
+        {
+            "bbox_obj": _bbox_list(inst.bbox_obj),
+            "bbox_visib": _bbox_list(inst.bbox_visib),
+            "px_count_all": int(inst.px_count_all),
+            "px_count_valid": int(inst.px_count_valid),
+            "px_count_visib": int(inst.px_count_visib),
+            "visib_fract": float(inst.visib_fract),
+        }
+        for inst in frame.instances
+    ]
+    target = frame.target
+    record: dict[str, Any] = {
+        "target_gt_id": frame.target_index,
+        "target_obj_id": None if target is None else int(target.obj_id),
+        "requested_visibility": None if requested_visibility is None else [float(v) for v in requested_visibility],
+        "achieved_visib_fract": None if target is None else float(target.visib_fract),
+    }
+    if requested_visibility is not None and target is not None:
+        record["in_band"] = in_band(float(target.visib_fract), requested_visibility)
+    if extra_meta:
+        record["meta"] = json.loads(json.dumps(dict(extra_meta), sort_keys=True, default=_json_default))
+    sensor = {
+        "cx": float(K[0, 2]),
+        "cy": float(K[1, 2]),
+        "depth_scale": depth_scale_mm,
+        "fx": float(K[0, 0]),
+        "fy": float(K[1, 1]),
+        "height": frame.height,
+        "width": frame.width,
+    }
+    return EncodedFrame(
+        scene_id=int(scene_id),
+        im_id=int(im_id),
+        depth_scale_mm=depth_scale_mm,
+        rgb_png=rgb_png,
+        depth_png=depth_png,
+        mask_pngs=tuple(masks),
+        camera=camera,
+        gt=gt,
+        gt_info=gt_info,
+        occlusion=record,
+        sensor=sensor,
+    )
+
+
+def _check_frame(frame: Frame, scene_id: int, im_id: int) -> None:
+    where = f"scene {scene_id} image {im_id}"
+    rgb = np.asarray(frame.rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise BopFormatError(f"{where}: rgb has shape {rgb.shape} {rgb.dtype}; expected (H, W, 3) uint8")
+    shape = rgb.shape[:2]
+    if np.asarray(frame.depth_m).shape != shape:
+        raise BopFormatError(f"{where}: depth_m has shape {np.asarray(frame.depth_m).shape}; expected {shape}")
+    for gt_id, inst in enumerate(frame.instances):
+        for attr in ("mask_full", "mask_visib"):
+            mask = np.asarray(getattr(inst, attr))
+            if mask.shape != shape or mask.dtype != bool:
+                raise BopFormatError(
+                    f"{where} instance {gt_id}: {attr} is {mask.shape} {mask.dtype}; expected {shape} bool"
+                )
+        if (inst.mask_visib & ~inst.mask_full).any():
+            raise BopFormatError(f"{where} instance {gt_id}: mask_visib has pixels outside mask_full")
+        if int(inst.mask_visib.sum()) != int(inst.px_count_visib):
+            raise BopFormatError(
+                f"{where} instance {gt_id}: px_count_visib={inst.px_count_visib} but mask_visib has "
+                f"{int(inst.mask_visib.sum())} pixels"
+            )
+        if int(inst.px_count_all) < int(inst.mask_full.sum()):
+            raise BopFormatError(
+                f"{where} instance {gt_id}: px_count_all={inst.px_count_all} is below the "
+                f"{int(inst.mask_full.sum())} pixels of mask_full"
+            )
+
+
+def _depth_png(depth_m: np.ndarray, depth_scale_mm: float, scene_id: int, im_id: int) -> np.ndarray:
+    ticks = np.rint(np.asarray(depth_m, dtype=np.float64) * (1000.0 / depth_scale_mm))
+    # NaN/inf/negative read invalid (0); past the PNG range too, like a sensor past its range,
+    # rather than a wrapped value.
+    with np.errstate(invalid="ignore"):
+        bad = ~(ticks >= 0) | (ticks > _UINT16_MAX)
+    if bad.any():
+        log.debug("scene %d image %d: %d invalid or out-of-range depth pixels set to 0", scene_id, im_id, bad.sum())
+        ticks[bad] = 0
+    return ticks.astype(np.uint16)
+
+
+# --------------------------------------------------------------------------------------------
 # Writer
 
 
@@ -414,120 +580,40 @@ class BopWriter:
         ``requested_visibility`` is the occlusion band asked of the generator; ``extra_meta``
         (JSON-able, deterministic) is stored with the image's occlusion record.
         """
-        if scene_id <= 0 or im_id < 0:
-            raise BopFormatError(f"scene_id={scene_id}, im_id={im_id}: expected scene_id >= 1 and im_id >= 0")
-        self._check_frame(frame, scene_id, im_id)
+        self.write_encoded(encode_frame(scene_id, im_id, frame, self.depth_scale_mm, requested_visibility, extra_meta))
+
+    def write_encoded(self, image: EncodedFrame) -> None:
+        """Write an image made by ``encode_frame`` (perhaps in another process): its PNGs, then
+        its index entries (committed on the next flush). The files equal ``write_frame``'s."""
+        if image.depth_scale_mm != self.depth_scale_mm:
+            raise BopFormatError(
+                f"image {image.im_id} was encoded with depth_scale {image.depth_scale_mm}; this dataset uses {self.depth_scale_mm}"
+            )
+        scene_id, im_id = image.scene_id, image.im_id
         sdir = self.scene_dir(scene_id)
         for sub in ("rgb", "depth", "mask", "mask_visib"):
             (sdir / sub).mkdir(parents=True, exist_ok=True)
         name = f"{im_id:06d}"
-        _write_png_atomic(sdir / "rgb" / f"{name}.png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
-        _write_png_atomic(sdir / "depth" / f"{name}.png", self._depth_png(frame.depth_m, scene_id, im_id))
-        for gt_id, inst in enumerate(frame.instances):
+        _write_bytes_atomic(sdir / "rgb" / f"{name}.png", image.rgb_png)
+        _write_bytes_atomic(sdir / "depth" / f"{name}.png", image.depth_png)
+        for gt_id, (mask_png, visib_png) in enumerate(image.mask_pngs):
             mask_name = f"{name}_{gt_id:06d}.png"
-            _write_png_atomic(sdir / "mask" / mask_name, inst.mask_full.astype(np.uint8) * 255)
-            _write_png_atomic(sdir / "mask_visib" / mask_name, inst.mask_visib.astype(np.uint8) * 255)
-
+            _write_bytes_atomic(sdir / "mask" / mask_name, mask_png)
+            _write_bytes_atomic(sdir / "mask_visib" / mask_name, visib_png)
         if not (self.root / "camera.json").is_file():
-            self._write_camera_json(frame)
+            # BOP's dataset-level sensor description (the toolkit reads it for image size and K).
+            write_json_atomic(self.root / "camera.json", image.sensor)
         # Every file of the image exists: now its index entries may be staged.
-        T_cam_world = invert_T(np.asarray(frame.T_world_cam, dtype=np.float64))
         index = self._scenes.setdefault(scene_id, _SceneIndex())
-        index.camera[im_id] = {
-            "cam_K": np.asarray(frame.K, dtype=np.float64).reshape(9).tolist(),
-            "depth_scale": self.depth_scale_mm,
-            "cam_R_w2c": T_cam_world[:3, :3].reshape(9).tolist(),
-            "cam_t_w2c": T_cam_world[:3, 3].tolist(),
-        }
-        index.gt[im_id] = [
-            {
-                "obj_id": int(inst.obj_id),
-                "cam_R_m2c": np.asarray(inst.R_cam_obj, dtype=np.float64).reshape(9).tolist(),
-                "cam_t_m2c": np.asarray(inst.t_cam_obj_mm, dtype=np.float64).reshape(3).tolist(),
-            }
-            for inst in frame.instances
-        ]
-        index.gt_info[im_id] = [
-            {
-                "bbox_obj": _bbox_list(inst.bbox_obj),
-                "bbox_visib": _bbox_list(inst.bbox_visib),
-                "px_count_all": int(inst.px_count_all),
-                "px_count_valid": int(inst.px_count_valid),
-                "px_count_visib": int(inst.px_count_visib),
-                "visib_fract": float(inst.visib_fract),
-            }
-            for inst in frame.instances
-        ]
-        target = frame.target
-        record: dict[str, Any] = {
-            "target_gt_id": frame.target_index,
-            "target_obj_id": None if target is None else int(target.obj_id),
-            "requested_visibility": None if requested_visibility is None else [float(v) for v in requested_visibility],
-            "achieved_visib_fract": None if target is None else float(target.visib_fract),
-        }
-        if requested_visibility is not None and target is not None:
-            record["in_band"] = in_band(float(target.visib_fract), requested_visibility)
-        if extra_meta:
-            record["meta"] = json.loads(json.dumps(dict(extra_meta), sort_keys=True, default=_json_default))
-        index.occlusion[im_id] = record
+        index.camera[im_id] = image.camera
+        index.gt[im_id] = image.gt
+        index.gt_info[im_id] = image.gt_info
+        index.occlusion[im_id] = image.occlusion
         self._dirty.add(scene_id)
         # Rewriting the indexes costs O(images); spacing flushes by 20x their cost keeps that
         # overhead near 5 % however large the dataset grows.
         if time.monotonic() - self._last_flush >= max(self.flush_interval_s, 20.0 * self._flush_cost_s):
             self.flush()
-
-    def _write_camera_json(self, frame: Frame) -> None:
-        # BOP's dataset-level sensor description (the toolkit reads it for image size and K).
-        K = np.asarray(frame.K, dtype=np.float64)
-        camera = {
-            "cx": float(K[0, 2]),
-            "cy": float(K[1, 2]),
-            "depth_scale": self.depth_scale_mm,
-            "fx": float(K[0, 0]),
-            "fy": float(K[1, 1]),
-            "height": frame.height,
-            "width": frame.width,
-        }
-        write_json_atomic(self.root / "camera.json", camera)
-
-    def _check_frame(self, frame: Frame, scene_id: int, im_id: int) -> None:
-        where = f"scene {scene_id} image {im_id}"
-        rgb = np.asarray(frame.rgb)
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise BopFormatError(f"{where}: rgb has shape {rgb.shape} {rgb.dtype}; expected (H, W, 3) uint8")
-        shape = rgb.shape[:2]
-        if np.asarray(frame.depth_m).shape != shape:
-            raise BopFormatError(f"{where}: depth_m has shape {np.asarray(frame.depth_m).shape}; expected {shape}")
-        for gt_id, inst in enumerate(frame.instances):
-            for attr in ("mask_full", "mask_visib"):
-                mask = np.asarray(getattr(inst, attr))
-                if mask.shape != shape or mask.dtype != bool:
-                    raise BopFormatError(
-                        f"{where} instance {gt_id}: {attr} is {mask.shape} {mask.dtype}; expected {shape} bool"
-                    )
-            if (inst.mask_visib & ~inst.mask_full).any():
-                raise BopFormatError(f"{where} instance {gt_id}: mask_visib has pixels outside mask_full")
-            if int(inst.mask_visib.sum()) != int(inst.px_count_visib):
-                raise BopFormatError(
-                    f"{where} instance {gt_id}: px_count_visib={inst.px_count_visib} but mask_visib has "
-                    f"{int(inst.mask_visib.sum())} pixels"
-                )
-            if int(inst.px_count_all) < int(inst.mask_full.sum()):
-                raise BopFormatError(
-                    f"{where} instance {gt_id}: px_count_all={inst.px_count_all} is below the "
-                    f"{int(inst.mask_full.sum())} pixels of mask_full"
-                )
-
-    def _depth_png(self, depth_m: np.ndarray, scene_id: int, im_id: int) -> np.ndarray:
-        ticks = np.rint(np.asarray(depth_m, dtype=np.float64) * (1000.0 / self.depth_scale_mm))
-        # NaN/inf/negative read invalid (0); past the PNG range too, like a sensor past its range,
-        # rather than a wrapped value.
-        with np.errstate(invalid="ignore"):
-            bad = ~(ticks >= 0) | (ticks > _UINT16_MAX)
-        if bad.any():
-            log.debug("scene %d image %d: %d invalid or out-of-range depth pixels set to 0", scene_id, im_id, bad.sum())
-            ticks[bad] = 0
-        return ticks.astype(np.uint16)
 
     # -- indexes
     def flush(self) -> None:

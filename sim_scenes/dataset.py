@@ -13,17 +13,31 @@ import json
 import logging
 import math
 import os
-from collections.abc import Callable, Mapping, Sequence
+import threading
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
 
-from sim_scenes.bop import DEFAULT_DEPTH_SCALE_MM, BopDataset, BopWriter, ModelEntry, write_json_atomic
+from sim_scenes.bop import (
+    DEFAULT_DEPTH_SCALE_MM,
+    BopDataset,
+    BopWriter,
+    EncodedFrame,
+    ModelEntry,
+    encode_frame,
+    write_json_atomic,
+)
 from sim_scenes.errors import OcclusionRequestError, SimScenesError
 from sim_scenes.types import Frame
+
+if TYPE_CHECKING:
+    from sim_scenes.objects import ObjectLibrary
+    from sim_scenes.scene import SceneConfig
 
 __all__ = [
     "CONFIG_FILE",
@@ -31,10 +45,14 @@ __all__ = [
     "DatasetConfigMismatchError",
     "DatasetSummary",
     "ImageRequest",
+    "RenderedImage",
+    "SceneWorker",
+    "SceneWorkerSpec",
     "generate_dataset",
     "image_seed",
     "parse_visibility_band",
     "plan_requests",
+    "render_image",
 ]
 
 log = logging.getLogger(__name__)
@@ -186,10 +204,106 @@ def _claim_root(root: Path, record: dict[str, Any]) -> None:
     write_json_atomic(path, record)
 
 
+@dataclass(frozen=True)
+class RenderedImage:
+    """A request rendered (the attempt that met its band) and encoded, ready for the writer."""
+
+    request: ImageRequest  # as planned
+    used: ImageRequest  # the attempt whose scene was kept (its seed and attempt are recorded)
+    image: EncodedFrame
+
+
+def render_image(
+    render: Callable[[ImageRequest], Frame],
+    request: ImageRequest,
+    *,
+    retries: int = 2,
+    meta_keys: Sequence[str] = ("tries",),
+    depth_scale_mm: float = DEFAULT_DEPTH_SCALE_MM,
+) -> RenderedImage:
+    """Render a request (with ``retries`` fresh scenes when its band is not met) and encode it:
+    everything ``generate_dataset`` writes for the image, wherever this runs."""
+    frame, used = _render_with_retries(render, request, retries)
+    return _encode(request, frame, used, meta_keys, depth_scale_mm)
+
+
+def _encode(
+    request: ImageRequest, frame: Frame, used: ImageRequest, meta_keys: Sequence[str], depth_scale_mm: float
+) -> RenderedImage:
+    meta = {"seed": used.seed, "attempt": used.attempt}
+    meta.update({k: frame.meta[k] for k in meta_keys if k in frame.meta})
+    image = encode_frame(
+        request.scene_id, request.im_id, frame, depth_scale_mm, requested_visibility=request.visibility, extra_meta=meta
+    )
+    return RenderedImage(request=request, used=used, image=image)
+
+
+class _WriteBehind:
+    """The dataset's one writer, on a background thread: encodes (when given a raw frame) and writes
+    each image, and exports its new models, in submission order, while the caller renders the next
+    image. At most ``depth`` images wait, so memory stays bounded. ``close`` waits for every
+    submitted image (each is complete, so it is kept), then the BopWriter's flush commits them."""
+
+    def __init__(self, writer: BopWriter, model_for: Callable[[int], ModelEntry], encode: Callable[..., RenderedImage],
+                 on_written: Callable[[], None], depth: int = 2) -> None:
+        self.writer, self.model_for, self.encode, self.on_written = writer, model_for, encode, on_written
+        self.depth = depth
+        self.written = 0
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bop-writer")
+        self._pending: list[Future] = []
+        self._abandon = threading.Event()
+
+    def _write(self, item: RenderedImage | tuple[ImageRequest, Frame, ImageRequest]) -> None:
+        if self._abandon.is_set():  # an earlier image failed, or a second Ctrl-C: write nothing more
+            return
+        rendered = item if isinstance(item, RenderedImage) else self.encode(*item)
+        for obj_id in dict.fromkeys(rendered.image.obj_ids):
+            if not self.writer.has_model(obj_id):
+                self.writer.write_model(self.model_for(obj_id))
+        self.writer.write_encoded(rendered.image)
+        self.written += 1
+        self.on_written()
+
+    def _reap(self, block: bool) -> None:
+        while self._pending and (block or self._pending[0].done()):
+            fut = self._pending[0]
+            try:
+                fut.result()
+            except BaseException:
+                self._abandon.set()
+                raise
+            self._pending.pop(0)
+
+    def submit(self, item: RenderedImage | tuple[ImageRequest, Frame, ImageRequest]) -> None:
+        self._reap(block=False)
+        while len(self._pending) >= self.depth:
+            wait(self._pending, return_when=FIRST_COMPLETED)
+            self._reap(block=False)
+        self._pending.append(self._pool.submit(self._write, item))
+
+    def close(self) -> None:
+        """Wait for every submitted image; a Ctrl-C while waiting drops the images not yet started."""
+        try:
+            while True:
+                try:
+                    self._reap(block=True)
+                    return
+                except KeyboardInterrupt:
+                    self._abandon.set()
+        finally:
+            self._abandon.set()
+            while True:
+                try:
+                    self._pool.shutdown(wait=True)  # the image being written finishes: never half of one
+                    break
+                except KeyboardInterrupt:
+                    continue
+
+
 def generate_dataset(
     out_dir: str | os.PathLike[str],
     requests: Sequence[ImageRequest],
-    render: Callable[[ImageRequest], Frame],
+    render: Callable[[ImageRequest], Frame] | None,
     model_for: Callable[[int], ModelEntry],
     config: Mapping[str, Any],
     *,
@@ -198,6 +312,7 @@ def generate_dataset(
     retries: int = 2,
     progress: bool = True,
     flush_interval_s: float = 2.0,
+    render_many: Callable[[Sequence[ImageRequest]], Iterable[RenderedImage]] | None = None,
 ) -> DatasetSummary:
     """Render every request into a BOP dataset at ``out_dir``, resuming a previous run.
 
@@ -205,6 +320,8 @@ def generate_dataset(
         requests: from ``plan_requests``; each image's content must depend only on its request.
         render: makes the Frame of a request (typically a SceneGenerator with the request's
             band and seed put into the scene config); its ``target_index`` is the occlusion target.
+            Rendering runs in this thread while a background thread encodes and writes the
+            previous image.
         model_for: obj_id -> the model to export; called once per object that appears.
         config: the resolved, JSON-able generation config, saved as ``generation_config.json``;
             a rerun with a different config (or plan) is refused.
@@ -214,37 +331,67 @@ def generate_dataset(
             many fresh scenes are tried with seeds derived from the image's seed; the attempt
             used is recorded. After that the error propagates (completed images are kept).
         progress: show a tqdm bar.
+        render_many: instead of ``render``: given the requests still to do (in plan order), yields
+            their ``RenderedImage``s (from ``render_image`` with the same ``retries``, ``meta_keys``
+            and ``depth_scale_mm``) in any order, e.g. from worker processes or Ray actors. They
+            are written in plan order, so the files are those ``render`` would give.
 
     Returns a ``DatasetSummary``. An exception (or Ctrl-C) keeps every completed image.
     """
     if retries < 0:
         raise OcclusionRequestError(f"retries={retries}: pass 0 or more")
+    if (render is None) == (render_many is None):
+        raise SimScenesError("generate_dataset: pass exactly one of render and render_many")
     root = Path(out_dir)
     _claim_root(root, _config_record(config, requests, depth_scale_mm))
-    generated = 0
     with BopWriter(root, depth_scale_mm=depth_scale_mm, flush_interval_s=flush_interval_s) as writer:
         done = {(r.scene_id, r.im_id) for r in requests if r.im_id in writer.completed_image_ids(r.scene_id)}
         if done:
             log.info("%s: resuming, %d of %d images already written", root, len(done), len(requests))
+        todo = [r for r in requests if (r.scene_id, r.im_id) not in done]
         bar = tqdm(total=len(requests), initial=len(done), disable=not progress, desc="scenes", unit="img")
+
+        def encode(request: ImageRequest, frame: Frame, used: ImageRequest) -> RenderedImage:
+            return _encode(request, frame, used, meta_keys, depth_scale_mm)
+
+        sink = _WriteBehind(writer, model_for, encode, lambda: bar.update(1))
         try:
-            for request in requests:
-                if (request.scene_id, request.im_id) in done:
-                    continue
-                frame, used = _render_with_retries(render, request, retries)
-                for inst in frame.instances:
-                    if not writer.has_model(int(inst.obj_id)):
-                        writer.write_model(model_for(int(inst.obj_id)))
-                meta = {"seed": used.seed, "attempt": used.attempt}
-                meta.update({k: frame.meta[k] for k in meta_keys if k in frame.meta})
-                writer.write_frame(
-                    request.scene_id, request.im_id, frame, requested_visibility=request.visibility, extra_meta=meta
-                )
-                generated += 1
-                bar.update(1)
+            if render is not None:
+                for request in todo:
+                    frame, used = _render_with_retries(render, request, retries)
+                    sink.submit((request, frame, used))
+            else:
+                assert render_many is not None
+                _write_in_plan_order(todo, render_many(todo), sink)
         finally:
-            bar.close()
+            try:
+                sink.close()
+            finally:
+                bar.close()
+        generated = sink.written
     return _summarise(root, requests, generated, len(done))
+
+
+def _write_in_plan_order(todo: Sequence[ImageRequest], results: Iterable[RenderedImage], sink: _WriteBehind) -> None:
+    """Hand results that arrive in any order to the writer in plan order (the first image written
+    sets camera.json), holding back those that arrive early."""
+    position = {(r.scene_id, r.im_id): i for i, r in enumerate(todo)}
+    early: dict[int, RenderedImage] = {}
+    next_i = 0
+    for result in results:
+        key = (result.request.scene_id, result.request.im_id)
+        if key not in position:
+            raise SimScenesError(f"scene {key[0]} image {key[1]} was rendered but not asked for")
+        i = position[key]
+        if i < next_i or i in early:
+            continue  # an item re-run after its worker died: the first result counts
+        early[i] = result
+        while next_i in early:
+            sink.submit(early.pop(next_i))
+            next_i += 1
+    if next_i < len(todo):
+        missing = todo[next_i]
+        raise SimScenesError(f"image {missing.im_id} of scene {missing.scene_id} was never rendered; rerun to resume")
 
 
 def _render_with_retries(
@@ -286,3 +433,59 @@ def _summarise(root: Path, requests: Sequence[ImageRequest], generated: int, res
         in_band=in_band,
         visib_fract=visib,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# A scene worker for other processes and Ray actors
+
+
+@dataclass(frozen=True)
+class SceneWorkerSpec:
+    """What a worker process needs to render requests exactly as the driver would; picklable, and
+    called (once per process or actor) it builds the ``SceneWorker``.
+
+    ``meshes``: the custom meshes as (path, unit, obj_id) in the driver's order, so each worker's
+    library gives them the driver's obj_ids (checked).
+    """
+
+    scene_config: SceneConfig  # the base config; each request sets visibility and seed
+    meshes: tuple[tuple[str, str, int], ...] = ()
+    meta_keys: tuple[str, ...] = ("tries",)
+    retries: int = 2
+    depth_scale_mm: float = DEFAULT_DEPTH_SCALE_MM
+
+    def __call__(self) -> SceneWorker:
+        return SceneWorker(self)
+
+
+class SceneWorker:
+    """Owns an ``ObjectLibrary`` (with the spec's meshes) and a ``SceneGenerator``, built once;
+    ``run(request)`` renders and encodes one image (``RenderedImage``)."""
+
+    def __init__(self, spec: SceneWorkerSpec, library: ObjectLibrary | None = None) -> None:
+        from sim_scenes import scene as scene_module  # mujoco: only where scenes are rendered
+        from sim_scenes.objects import ObjectLibrary
+
+        self.spec = spec
+        if library is None:
+            library = ObjectLibrary.default()
+            for path, unit, obj_id in spec.meshes:
+                asset = library.add_mesh(Path(path), unit=unit)
+                if asset.obj_id != obj_id:
+                    raise SimScenesError(
+                        f"mesh {path} got obj_id {asset.obj_id} in this worker but {obj_id} in the driver; "
+                        "every process must load the same library and meshes in the same order"
+                    )
+        self.library = library
+        self.generator = scene_module.SceneGenerator(library)
+
+    def render(self, request: ImageRequest) -> Frame:
+        """The Frame of one attempt of a request (no retries, not encoded)."""
+        config = dataclasses.replace(self.spec.scene_config, visibility=request.visibility, seed=request.seed)
+        return self.generator.generate(config)
+
+    def run(self, request: ImageRequest) -> RenderedImage:
+        spec = self.spec
+        return render_image(
+            self.render, request, retries=spec.retries, meta_keys=spec.meta_keys, depth_scale_mm=spec.depth_scale_mm
+        )

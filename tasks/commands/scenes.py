@@ -3,14 +3,19 @@
 Thin: parse the arguments, build the object library and a ``SceneConfig``, and hand over to
 ``sim_scenes.dataset.generate_dataset`` (which plans the images, seeds each one from --seed
 and its index, writes the BOP files crash-safely and resumes an interrupted run).
+
+With ``--executor local --workers 1`` (the default) the scenes render in this process. Otherwise
+``sim_scenes.dataset.SceneWorker``s render and encode them in spawned processes or Ray actors
+(``tasks.executors``), and this process alone writes the dataset, in plan order, so the files
+and resuming are those of the single-process run.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +66,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--width", type=int, metavar="W", help="image width in pixels")
     parser.add_argument("--height", type=int, metavar="H", help="image height in pixels")
     parser.add_argument("--depth-noise", action="store_true", help="apply the depth-sensor noise model")
+    parser.add_argument(
+        "--executor",
+        choices=["local", "ray"],
+        default="local",
+        help="where the scenes render: this machine (default) or Ray actors; the files are the same",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="rendering processes (local) or actors (ray); default 1 (local: in this process)",
+    )
+    parser.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="an existing Ray cluster (`ray start --head` prints it; 'auto' finds a local one); "
+        "default with --executor ray: a private instance on this machine",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(handler=_run)
 
@@ -89,6 +113,10 @@ def _run(args: argparse.Namespace) -> int:
         raise OcclusionRequestError(f"--seed {args.seed}: the seed must be a non-negative integer")
     if args.distractors is not None and args.distractors < 0:
         raise OcclusionRequestError(f"--distractors {args.distractors}: pass 0 or more clutter objects")
+    if args.workers < 1:
+        raise OcclusionRequestError(f"--workers {args.workers}: pass 1 or more")
+    if args.ray_address and args.executor != "ray":
+        raise OcclusionRequestError(f"--ray-address {args.ray_address} needs --executor ray")
     for name in ("width", "height"):
         value = getattr(args, name)
         if value is not None and not 16 <= value <= 4096:
@@ -103,9 +131,8 @@ def _run(args: argparse.Namespace) -> int:
     requests = plan_requests(bands, args.count, args.seed)
 
     from sim_scenes.bop import ModelEntry
-    from sim_scenes.dataset import generate_dataset
+    from sim_scenes.dataset import ImageRequest, RenderedImage, SceneWorker, SceneWorkerSpec, generate_dataset
     from sim_scenes.objects import ObjectLibrary
-    from sim_scenes.scene import SceneGenerator
 
     library = ObjectLibrary.default()
     meshes = []
@@ -128,18 +155,30 @@ def _run(args: argparse.Namespace) -> int:
         "meshes": meshes,
         "scene_config": json.loads(base.to_json()),
     }
-    generator = SceneGenerator(library)
-
-    def render(request: Any) -> Any:
-        return generator.generate(dataclasses.replace(base, visibility=request.visibility, seed=request.seed))
 
     def model_for(obj_id: int) -> ModelEntry:
         asset = library.get(obj_id)
         return ModelEntry(obj_id=asset.obj_id, mesh_mm=asset.mesh_mm, info=asset.model_info, name=asset.name)
 
-    summary = generate_dataset(
-        args.out, requests, render, model_for, resolved, meta_keys=_META_KEYS, progress=not args.no_progress
+    spec = SceneWorkerSpec(
+        scene_config=base,
+        meshes=tuple((m["path"], m["unit"], m["obj_id"]) for m in meshes),
+        meta_keys=_META_KEYS,
     )
+    common: dict[str, Any] = {"meta_keys": spec.meta_keys, "retries": spec.retries, "progress": not args.no_progress}
+    if args.executor == "local" and args.workers == 1:
+        # In this process, on the library already loaded; the writer works on a second thread.
+        worker = SceneWorker(spec, library=library)
+        summary = generate_dataset(args.out, requests, worker.render, model_for, resolved, **common)
+    else:
+        from tasks.executors import make_executor
+
+        with make_executor(args.executor, spec, args.workers, args.ray_address) as executor:
+
+            def render_many(todo: Sequence[ImageRequest]) -> Iterator[RenderedImage]:
+                return (result for _, result in executor.run(todo))
+
+            summary = generate_dataset(args.out, requests, None, model_for, resolved, render_many=render_many, **common)
     log.info(
         "%s: %d images (%d new, %d resumed); occlusion target in the requested band in %d of %d",
         summary.root,

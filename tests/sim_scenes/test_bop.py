@@ -217,16 +217,17 @@ def test_same_input_writes_identical_files(tmp_path):
 
 
 def test_crash_mid_image_is_not_listed(tmp_path, monkeypatch):
-    real = bop._write_png_atomic
+    real = bop._write_bytes_atomic
     calls = {"n": 0}
 
-    def crash_on_fifth_png_of_second_image(path, image):
-        calls["n"] += 1
-        if calls["n"] == 8 + 5:  # image 0 writes 2 + 2 * 3 = 8 PNGs
-            raise OSError("simulated crash")
-        real(path, image)
+    def crash_on_fifth_png_of_second_image(path, data):
+        if path.suffix == ".png" and "test" in path.parts:  # an image's PNGs, not the models' textures
+            calls["n"] += 1
+            if calls["n"] == 8 + 5:  # image 0 writes 2 + 2 * 3 = 8 PNGs
+                raise OSError("simulated crash")
+        real(path, data)
 
-    monkeypatch.setattr(bop, "_write_png_atomic", crash_on_fifth_png_of_second_image)
+    monkeypatch.setattr(bop, "_write_bytes_atomic", crash_on_fifth_png_of_second_image)
     with pytest.raises(OSError, match="simulated"):
         write_bop_dataset(tmp_path, [synthetic_frame(0), synthetic_frame(1)], [model_for(1), model_for(2), model_for(3)])
     # Image 1's rgb/depth/first mask exist on disk, but no index lists it.

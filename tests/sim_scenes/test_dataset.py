@@ -12,8 +12,9 @@ from sim_scenes.dataset import (
     image_seed,
     parse_visibility_band,
     plan_requests,
+    render_image,
 )
-from sim_scenes.errors import OcclusionRequestError
+from sim_scenes.errors import OcclusionRequestError, SimScenesError
 
 BANDS = [(0.0, 0.1), (0.4, 0.5), (0.9, 1.0)]
 CONFIG = {"bands": BANDS, "count": 2, "seed": 5, "scene": {"distractors": 0}}
@@ -127,3 +128,43 @@ def test_unmet_band_retries_with_derived_seeds_then_fails_clearly(tmp_path):
     with pytest.raises(OcclusionRequestError, match=r"image 1: visibility band \[0.4, 0.5\) was not met in 2 scenes"):
         generate_dataset(tmp_path / "c", plan, picky_render, model_for, CONFIG, progress=False, retries=1)
     assert BopDataset(tmp_path / "c").image_ids(1) == [0]  # the completed image is kept
+
+
+def test_results_in_any_order_are_written_in_plan_order(tmp_path):
+    """render_many (worker processes, Ray actors) may finish images in any order and re-run one;
+    the files are those of the serial run."""
+    plan = plan_requests(BANDS, 2, seed=5)
+    generate_dataset(tmp_path / "serial", plan, render, model_for, CONFIG, progress=False)
+    asked = []
+
+    def out_of_order(todo):
+        asked.append([r.im_id for r in todo])
+        results = [render_image(render, r) for r in todo]
+        return [*reversed(results), results[0]]  # the last: a re-run of an item whose worker died
+
+    summary = generate_dataset(tmp_path / "many", plan, None, model_for, CONFIG, progress=False, render_many=out_of_order)
+    assert asked == [list(range(6))] and summary.generated == 6
+    assert _files(tmp_path / "many") == _files(tmp_path / "serial")
+
+
+def test_interrupted_render_many_resumes_to_identical_output(tmp_path):
+    plan = plan_requests(BANDS, 2, seed=5)
+    generate_dataset(tmp_path / "full", plan, render, model_for, CONFIG, progress=False)
+
+    def dies_after_three(todo):
+        for i in (1, 0, 3):  # image 3 arrives before 2, so it is held back and lost with the run
+            yield render_image(render, todo[i])
+        raise Crash("the driver lost its workers")
+
+    with pytest.raises(Crash):
+        generate_dataset(tmp_path / "part", plan, None, model_for, CONFIG, progress=False, render_many=dies_after_three)
+    assert BopDataset(tmp_path / "part").image_ids(1) == [0, 1]
+
+    def in_order(todo):
+        return [render_image(render, r) for r in todo]
+
+    summary = generate_dataset(tmp_path / "part", plan, None, model_for, CONFIG, progress=False, render_many=in_order)
+    assert (summary.resumed, summary.generated) == (2, 4)
+    assert _files(tmp_path / "part") == _files(tmp_path / "full")
+    with pytest.raises(SimScenesError, match="exactly one of render and render_many"):
+        generate_dataset(tmp_path / "part", plan, render, model_for, CONFIG, progress=False, render_many=in_order)
