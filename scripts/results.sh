@@ -23,4 +23,8 @@ if [ "${1:-}" != "--quick" ]; then
   mkdir -p results/sensor
   cp runs/sensor/{summary.json,results.md,sweep_config.json,recall_per_decile.png,pick_per_decile.png,ar_vs_uar.png} results/sensor/
   cp runs/sensor/{uar_by_depth_noise.png,uar_by_mask_noise.png,heatmap_depth_noise.png,heatmap_mask_noise.png} results/sensor/
+  # the detector track: every method on ground-truth masks and on rgbd-templates detections, paired
+  $wb sweep --config configs/detector_sweep.yaml --out runs/detector
+  mkdir -p results/detector
+  cp runs/detector/{summary.json,results.md,sweep_config.json,recall_per_decile.png,ar_vs_uar.png,uar_by_masks.png,heatmap_masks.png} results/detector/
 fi
