@@ -176,6 +176,8 @@ class RayExecutor:
     def __enter__(self) -> RayExecutor:
         ray = self._ray = _import_ray()
         env = dict(WORKER_ENV)
+        if ray.is_initialized() and self.address:
+            logger.warning("Ray is already initialised in this process; --ray-address %s is not used", self.address)
         try:
             if not ray.is_initialized():
                 kwargs: dict[str, Any] = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": False}
