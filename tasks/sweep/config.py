@@ -127,6 +127,11 @@ class SweepConfig:
         if bad_sources or not masks:
             raise TasksError(f"masks {bad_sources or masks}: choose from {list(MASK_SOURCES)} (comma-separated for both)")
         object.__setattr__(self, "masks", tuple(m for m in MASK_SOURCES if m in masks))
+        if "gt" not in self.masks and any(m > 0 for m in self.mask_noise):
+            raise TasksError(
+                f"mask_noise levels {list(self.mask_noise)} corrupt the ground-truth mask, but masks={list(self.masks)}; "
+                "add gt to the mask sources (--masks gt,detector) or drop the mask-noise levels"
+            )
         bad = [m for m in self.mask_noise if m > 1.0]
         if bad:
             raise TasksError(f"mask_noise levels {bad}: a corruption severity lies in [0, 1]")

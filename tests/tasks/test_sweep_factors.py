@@ -180,3 +180,5 @@ def test_detector_masks_are_a_mask_source_beside_the_ground_truth(tmp_path):
         SensorFactors(mask_noise=0.5, masks="detector")
     with pytest.raises(TasksError, match="choose from"):
         SweepConfig(methods=("fpfh-icp",), masks=("sam",))
+    with pytest.raises(TasksError, match="add gt to the mask sources"):
+        SweepConfig(methods=("fpfh-icp",), masks=("detector",), mask_noise=(0, 0.5))
