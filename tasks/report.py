@@ -253,13 +253,13 @@ def _factor_plots(factor: str, fs: dict[str, Any], out: Path) -> list[Path]:
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
 
-    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names) + 1, 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(names), figsize=(2.6 * len(names) + 2.2, 3.8), squeeze=False)
     image = None
-    for ax, name in zip(axes[0], names, strict=True):
+    for k, (ax, name) in enumerate(zip(axes[0], names, strict=True)):
         grid = np.array([[np.nan if v is None else v for v in row] for row in fs["methods"][name]["decile_ar"]], dtype=float)
         image = ax.imshow(grid.T, origin="lower", aspect="auto", vmin=0, vmax=1, cmap="viridis")
         ax.set_xticks(range(len(levels)), [level_text(lv) for lv in levels])
-        ax.set_yticks(range(10), DECILE_LABELS, fontsize=7)
+        ax.set_yticks(range(10), DECILE_LABELS if k == 0 else [], fontsize=7)  # the first panel labels the rows
         ax.set_xlabel(factor)
         ax.set_title(name)
         for (i, j), v in np.ndenumerate(grid):
