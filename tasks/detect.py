@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tasks.errors import TasksError
-from waldo.detection.detector import DETECTOR_METHODS
+from waldo.detection.detector import DETECTOR_METHODS, DetectionTimings
 
 __all__ = [
     "DETECTOR_METHODS",
@@ -47,17 +47,12 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ImageTiming:
+    """One image's detector times (``waldo.detection.DetectionTimings``) and proposal count."""
+
     scene_id: int
     im_id: int
-    proposals_s: float
-    identification_s: float
+    timings: DetectionTimings
     n_proposals: int
-    proposals_cpu_s: float = 0.0
-    identification_cpu_s: float = 0.0
-
-    @property
-    def total_s(self) -> float:
-        return self.proposals_s + self.identification_s
 
 
 @dataclass(frozen=True)
@@ -76,20 +71,21 @@ class DetectionRun:
         """Median seconds per image, total and per stage, and the stages' shares of the total."""
         if not self.timings:
             return {"images": 0}
-        total = [t.total_s for t in self.timings]
-        props = sum(t.proposals_s for t in self.timings)
-        ident = sum(t.identification_s for t in self.timings)
+        times = [t.timings for t in self.timings]
+        total = [t.total_s for t in times]
+        props = sum(t.proposals_s for t in times)
+        ident = sum(t.identification_s for t in times)
         return {
             "images": len(self.timings),
             "median_image_s": statistics.median(total),
-            "median_proposals_s": statistics.median(t.proposals_s for t in self.timings),
-            "median_identification_s": statistics.median(t.identification_s for t in self.timings),
+            "median_proposals_s": statistics.median(t.proposals_s for t in times),
+            "median_identification_s": statistics.median(t.identification_s for t in times),
             "proposals_share": props / max(props + ident, 1e-12),
             "identification_share": ident / max(props + ident, 1e-12),
             "median_proposals_per_image": statistics.median(t.n_proposals for t in self.timings),
-            "median_image_cpu_s": statistics.median(t.proposals_cpu_s + t.identification_cpu_s for t in self.timings),
-            "median_proposals_cpu_s": statistics.median(t.proposals_cpu_s for t in self.timings),
-            "median_identification_cpu_s": statistics.median(t.identification_cpu_s for t in self.timings),
+            "median_image_cpu_s": statistics.median(t.proposals_cpu_s + t.identification_cpu_s for t in times),
+            "median_proposals_cpu_s": statistics.median(t.proposals_cpu_s for t in times),
+            "median_identification_cpu_s": statistics.median(t.identification_cpu_s for t in times),
         }
 
 
@@ -211,14 +207,12 @@ def detect_dataset(
             for obj_id in by_image[(scene_id, im_id)]:  # template preparation outside the image's time
                 runner.model(obj_id, renderer)
             result = runner.detect(scene_id, im_id, by_image[(scene_id, im_id)], renderer)
-            t = result.timings
-            timings.append(ImageTiming(scene_id, im_id, t.proposals_s, t.identification_s, result.n_proposals,
-                                       t.proposals_cpu_s, t.identification_cpu_s))
+            timings.append(ImageTiming(scene_id, im_id, result.timings, result.n_proposals))
             for det in sorted(result.detections, key=lambda d: -d.score):
                 out.append(CocoDetection(
                     scene_id=int(scene_id), im_id=int(im_id), obj_id=int(det.obj_id), score=float(det.score),
                     bbox_xywh=tuple(float(v) for v in det.bbox_xywh), segmentation=encode_mask_rle(det.mask),  # type: ignore[arg-type]
-                    time_s=float(t.total_s),
+                    time_s=float(result.timings.total_s),
                 ))
     return DetectionRun(method=method, detections=out, timings=timings, template_preparation_s=dict(runner.preparation_s),
                         targets=targets)
@@ -240,9 +234,9 @@ def write_detection_run(path: Path, run: DetectionRun, dataset: Any, split: str,
         "timing": run.timing_summary(),
         "template_preparation_s": run.template_preparation_s,
         "per_image": [
-            {"scene_id": t.scene_id, "im_id": t.im_id, "proposals_s": round(t.proposals_s, 4),
-             "identification_s": round(t.identification_s, 4), "proposals_cpu_s": round(t.proposals_cpu_s, 4),
-             "identification_cpu_s": round(t.identification_cpu_s, 4), "proposals": t.n_proposals}
+            {"scene_id": t.scene_id, "im_id": t.im_id, "proposals_s": round(t.timings.proposals_s, 4),
+             "identification_s": round(t.timings.identification_s, 4), "proposals_cpu_s": round(t.timings.proposals_cpu_s, 4),
+             "identification_cpu_s": round(t.timings.identification_cpu_s, 4), "proposals": t.n_proposals}
             for t in run.timings
         ],
         "settings": dict(settings or {}),
