@@ -63,10 +63,6 @@ class SensorFactors:
         object.__setattr__(self, "depth_noise", dn)
         object.__setattr__(self, "mask_noise", mn)
 
-    @property
-    def exact(self) -> bool:
-        return self.depth_noise == 0.0 and self.mask_noise == 0.0 and self.masks == "gt"
-
 
 def apply_sensor(
     depth_m: np.ndarray, mask: np.ndarray, factors: SensorFactors, scene_seed: int
