@@ -30,7 +30,7 @@ _ARCH_FIELDS = {
     "backbone": ("image_size", "patch_size", "width", "depth", "heads", "feature_blocks", "out_dim", "patch_stem"),
     "matcher": (
         "width", "heads", "ffn_mult", "geo_embed_dim", "coarse_blocks", "dense_blocks", "dense_width", "dense_heads", "sa_radii",
-        "token_layout", "descriptor_radii",
+        "token_layout", "descriptor_radii", "registration_prior",
     ),
 }
 

@@ -95,6 +95,9 @@ class MatcherConfig:
     # learnt image features, at these radii (normalised units); () switches them off. They stand
     # in for the pretrained foundation features the paper uses and this project cannot download.
     descriptor_radii: tuple[float, ...] = ()
+    # The training-free registration prior (waldo.prior): FPFH-RANSAC model coordinates of every
+    # coarse point, embedded and added to the coarse stage's input (fifth+ session, issue 12).
+    registration_prior: bool = False
 
 
 @dataclass(frozen=True)
@@ -126,6 +129,9 @@ class PipelineConfig:
     # Weighted SVD of the dense stage on the foreground points only ("foreground", SAM-6D) or on
     # every observed point weighted by its best assignment value ("soft"; see pose_from_assignment).
     svd_weights: Literal["foreground", "soft"] = "foreground"
+    # RANSAC runs of the registration prior (networks with matcher.registration_prior); the best
+    # by inlier fitness is kept. More runs: a more reliable prior, ~50 ms each on this CPU.
+    prior_runs: int = 3
 
 
 @dataclass(frozen=True)
@@ -153,11 +159,12 @@ class WaldoConfig:
         return config_from_dict(d)
 
 
-# The fourth session's recipe for both presets (issue 12, waldo/train/README.md "The descriptor
-# recipe"): FPFH descriptors at 0.2 and 0.4 radii beside the image features, and a 112 px image path
-# (7 x 7 patch tokens; a quarter of the backbone cost, which dominated a CPU training step).
-_DESCRIPTOR_RADII = (0.2, 0.4)
-_CPU_BACKBONE = BackboneConfig(image_size=112)
+# The sixth session's recipe for both presets (issue 12, waldo/train/README.md "Sixth session"): the
+# shipped networks' architecture (224 px image path, no FPFH point descriptors) plus the training-free
+# registration prior (waldo.prior) on the coarse stage's input, grafted onto the shipped weights.
+# The fourth session's recipe (112 px + FPFH descriptors, waldo/train/fourth_session/) still loads:
+# weights keep their architecture.
+_ARCH = MatcherConfig(registration_prior=True)
 
 
 def _waldo() -> WaldoConfig:
@@ -165,17 +172,13 @@ def _waldo() -> WaldoConfig:
     # the shipped 2,500-step weights (waldo/weights/waldo.json, meta.selection), never on the
     # evaluation set: with confidence ranking K = 8 / N = 2 scored UAR 0.50 there, fit 0.65, and
     # K = 16 / N = 1 / fit 0.68 (a second dense pass did not pay at this training stage).
-    return WaldoConfig(
-        name="waldo", backbone=_CPU_BACKBONE, matcher=MatcherConfig(descriptor_radii=_DESCRIPTOR_RADII),
-        pipeline=PipelineConfig(hypotheses=16, refine_steps=1, pose_ranking="fit"),
-    )
+    return WaldoConfig(name="waldo", matcher=_ARCH, pipeline=PipelineConfig(hypotheses=16, refine_steps=1, pose_ranking="fit"))
 
 
 def _sam6d() -> WaldoConfig:
     return WaldoConfig(
         name="sam6d",
-        backbone=_CPU_BACKBONE,
-        matcher=MatcherConfig(token_layout="shared", descriptor_radii=_DESCRIPTOR_RADII),
+        matcher=dataclasses.replace(_ARCH, token_layout="shared"),
         pipeline=PipelineConfig(sampling="uniform", hypotheses=1, refine_steps=1),
     )
 
@@ -251,6 +254,8 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError("pipeline.hypotheses and pipeline.refine_steps must be >= 1")
     if m.width % m.heads or m.dense_width % m.dense_heads:
         raise WaldoError("matcher.width / dense_width must be divisible by matcher.heads / dense_heads")
+    if p.prior_runs < 1:
+        raise WaldoError(f"pipeline.prior_runs={p.prior_runs} must be >= 1")
     if len(m.sa_radii) != len(m.sa_samples):
         raise WaldoError("matcher.sa_radii and matcher.sa_samples must have the same length")
 

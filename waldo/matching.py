@@ -31,6 +31,7 @@ from waldo.geometry import ball_query
 from waldo.hypotheses import token_probabilities
 from waldo.model.network import WaldoNet
 from waldo.observation import ProcessedObservation, masked_crop, process_observation
+from waldo.prior import RegistrationPrior, model_reference, prior_features, registration_prior
 from waldo.sampling import (
     farthest_point_sampling,
     inverse_distance_interpolate,
@@ -56,6 +57,8 @@ __all__ = [
     "dense_logits_under_poses",
     "build_training_sample",
     "forward_train",
+    "observation_prior",
+    "coarse_prior_features",
 ]
 
 
@@ -296,16 +299,42 @@ def dense_logits_under_poses(
     )
 
 
+def observation_prior(
+    obs: ObservedCloud, model: ObjectModel, config: WaldoConfig, rng: np.random.Generator
+) -> RegistrationPrior | None:
+    """The registration prior of ``obs`` against the whole ``model`` (``waldo.prior``), or None
+    when the config's network reads none. The RANSAC seed is drawn from ``rng``."""
+    if not config.matcher.registration_prior:
+        return None
+    ref_pts, ref_nrm = model_reference(model)
+    seed = int(rng.integers(2**31 - 1))
+    return registration_prior(obs.points, obs.normals, ref_pts, ref_nrm, config.pipeline.prior_runs, seed)
+
+
+def coarse_prior_features(
+    prior: RegistrationPrior | None, obs_points: np.ndarray, model_points: np.ndarray, obs_coarse: np.ndarray, model_coarse: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """(Nc, PRIOR_DIM) features of the coarse observed / model points, their closeness measured
+    against the whole observed / model cloud given (None without a prior)."""
+    if prior is None:
+        return None
+    return (
+        prior_features(prior, obs_points[obs_coarse], "obs", model_points),
+        prior_features(prior, model_points[model_coarse], "model", obs_points),
+    )
+
+
 @dataclass(frozen=True)
 class TrainingSample:
     """One training instance: clouds plus the ground-truth pose in normalised units
-    (p_obs = R_gt p_model + t_gt)."""
+    (p_obs = R_gt p_model + t_gt), and the registration prior when the network reads one."""
 
     obs: ObservedCloud
     model: ModelCloud
     R_gt: np.ndarray
     t_gt: np.ndarray
     obj_id: int
+    prior: RegistrationPrior | None = None
 
 
 def build_training_sample(
@@ -333,7 +362,10 @@ def build_training_sample(
     obs = observed_cloud(processed, config.pipeline.observed_points, rng, radii)
     mdl = model_cloud(model, config.pipeline.model_points, config.backbone.image_size, rng, views, radii)
     t_norm = (np.asarray(t_gt_mm, dtype=np.float64) - obs.centroid_mm) / obs.radius_mm
-    return TrainingSample(obs=obs, model=mdl, R_gt=np.asarray(R_gt, dtype=np.float64), t_gt=t_norm, obj_id=model.obj_id)
+    prior = observation_prior(obs, model, config, rng)
+    return TrainingSample(
+        obs=obs, model=mdl, R_gt=np.asarray(R_gt, dtype=np.float64), t_gt=t_norm, obj_id=model.obj_id, prior=prior
+    )
 
 
 @dataclass(frozen=True)
@@ -394,7 +426,19 @@ def forward_train(
     N_o = _t(np.stack([s.obs.normals for s in samples]), device)
     P_m = _t(np.stack([s.model.points for s in samples]), device)
     N_m = _t(np.stack([s.model.normals for s in samples]), device)
-    coarse = net.coarse_logits(gather(emb_o, ci_o), gather(P_o, ci_o), gather(N_o, ci_o), gather(emb_m, ci_m), gather(P_m, ci_m), gather(N_m, ci_m))
+    prior_o = prior_m = None
+    if m.registration_prior:
+        feats = []
+        for b, s in enumerate(samples):
+            if s.prior is None:
+                raise ValueError("this network reads a registration prior; build its samples with the same config")
+            feats.append(coarse_prior_features(s.prior, s.obs.points, s.model.points, ci_o[b], ci_m[b]))
+        prior_o = _t(np.stack([f[0] for f in feats]), device)
+        prior_m = _t(np.stack([f[1] for f in feats]), device)
+    coarse = net.coarse_logits(
+        gather(emb_o, ci_o), gather(P_o, ci_o), gather(N_o, ci_o), gather(emb_m, ci_m), gather(P_m, ci_m), gather(N_m, ci_m),
+        prior_o=prior_o, prior_m=prior_m,
+    )
     di_o, di_m, sp_o, sp_m = [], [], [], []
     groups_o: list[list[np.ndarray]] = [[] for _ in m.sa_radii]
     groups_m: list[list[np.ndarray]] = [[] for _ in m.sa_radii]

@@ -31,11 +31,13 @@ from waldo.matching import (
     DenseSet,
     ModelCloud,
     ObservedCloud,
+    coarse_prior_features,
     dense_logits_under_poses,
     dense_set,
     embed_model,
     embed_observation,
     model_cloud,
+    observation_prior,
     observed_cloud,
     select_dense,
     visibility_from_coarse,
@@ -206,6 +208,10 @@ class WaldoEstimator:
         obs = observed_cloud(processed, p.observed_points, rng, cfg.matcher.descriptor_radii)
         obs_ci = farthest_point_sampling(obs.points, cfg.matcher.coarse_points, rng)
         timings["preparation"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        prior = observation_prior(obs, model, cfg, rng)
+        if prior is not None:
+            timings["prior"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         emb_o = embed_observation(self.net, obs, self.device)
@@ -216,13 +222,15 @@ class WaldoEstimator:
         mdl_ci = prepared.coarse_idx
         pts_oc = torch.as_tensor(obs.points[obs_ci], device=dev)
         pts_mc = torch.as_tensor(mdl.points[mdl_ci], device=dev)
+        prior_feats = coarse_prior_features(prior, obs.points, mdl.points, obs_ci, mdl_ci)
+        prior_o, prior_m = (None, None) if prior_feats is None else (torch.as_tensor(f, device=dev)[None] for f in prior_feats)
         t0 = time.perf_counter()
         coarse = self._logits(
             "coarse",
             lambda: self.net.coarse_logits(
                 emb_o[:, obs_ci], pts_oc[None], torch.as_tensor(obs.normals[obs_ci], device=dev)[None],
                 prepared.emb[:, mdl_ci], pts_mc[None], torch.as_tensor(mdl.normals[mdl_ci], device=dev)[None],
-                all_blocks=False, geo_m=prepared.coarse_geo,
+                all_blocks=False, geo_m=prepared.coarse_geo, prior_o=prior_o, prior_m=prior_m,
             ),
             pts_oc[None], pts_mc[None], obs,
         )[0]

@@ -46,17 +46,21 @@ def test_missing_and_corrupt_checkpoints_raise_weights_error(tmp_path):
 
 def test_weights_keep_their_architecture_under_a_preset(tmp_path):
     """Shipped weights of an older architecture still run when the preset's training architecture
-    has moved on (224 px, no descriptors vs the preset's 112 px + FPFH): the estimator adopts the
-    weights' architecture and the preset's inference switches; other tokens are refused."""
+    has moved on (the fourth session's 112 px + FPFH descriptors, no registration prior, vs the
+    preset's 224 px + prior): the estimator adopts the weights' architecture and the preset's
+    inference switches; other tokens are refused."""
     from waldo.pipeline import WaldoEstimator
 
-    old = preset("waldo").replace(**{"backbone.image_size": 224, "matcher.descriptor_radii": ()})
+    old = preset("waldo").replace(
+        **{"backbone.image_size": 112, "matcher.descriptor_radii": (0.2, 0.4), "matcher.registration_prior": False}
+    )
     assert old.backbone.image_size != preset("waldo").backbone.image_size
     path = save_checkpoint(tmp_path / "old.pt", build_network(old, seed=0), old)
     with pytest.raises(WeightsError, match="another architecture"):
         load_checkpoint(path, preset("waldo"))
     est = WaldoEstimator("waldo", weights=path)
-    assert est.config.backbone.image_size == 224 and est.config.matcher.descriptor_radii == ()
+    assert est.config.backbone.image_size == 112 and est.config.matcher.descriptor_radii == (0.2, 0.4)
+    assert not est.config.matcher.registration_prior and est.net.prior_embed is None
     assert est.config.pipeline == preset("waldo").pipeline
     with pytest.raises(WeightsError, match="other method"):
         WaldoEstimator("sam6d", weights=path)

@@ -149,3 +149,21 @@ def test_fork_from_network_only_weights_continues_the_step_count(world_factory, 
     record = json.loads((fork / "run.json").read_text())
     assert record["forked_from"]["step"] == 3 and record["forked_from"]["optimizer_state"] is False
     assert record["steps"] == 5
+
+
+def test_fork_grafts_the_registration_prior_onto_weights_without_one(world_factory, tmp_path):
+    """Weights trained without the prior fork into a run that reads one: every parent parameter is
+    kept, the prior's embedding is new and listed in the record, the step count continues."""
+    from waldo.checkpoint import save_checkpoint
+    from waldo.model.factory import build_network
+
+    old = tiny_config().replace(**{"matcher.registration_prior": False})
+    parent_net = build_network(old, seed=9)
+    parent = save_checkpoint(tmp_path / "old.pt", parent_net, old, {"steps": 2})
+    fork = tmp_path / "grafted"
+    train(world_factory, fork, _cfg(3), tiny_config(), progress=False, init_from=parent)
+    record = json.loads((fork / "run.json").read_text())
+    assert record["forked_from"]["step"] == 2 and record["steps"] == 3
+    assert record["forked_from"]["grafted"] and all(k.startswith("prior_embed.") for k in record["forked_from"]["grafted"])
+    net, cfg, _ = load_checkpoint(fork / "final.pt")
+    assert cfg.matcher.registration_prior and net.prior_embed is not None

@@ -22,6 +22,7 @@ from waldo.config import WaldoConfig
 from waldo.descriptors import descriptor_dim
 from waldo.model.backbone import ViTBackbone
 from waldo.model.network import WaldoNet
+from waldo.prior import PRIOR_DIM
 
 __all__ = ["build_backbone", "build_network", "count_parameters"]
 
@@ -56,6 +57,7 @@ def build_network(config: WaldoConfig, seed: int = 0) -> WaldoNet:
             sa_radii=tuple(m.sa_radii),
             image_size=config.backbone.image_size,
             descriptor_dim=descriptor_dim(tuple(m.descriptor_radii)),
+            prior_dim=PRIOR_DIM if m.registration_prior else 0,
         )
     return net
 

@@ -40,6 +40,7 @@ class WaldoNet(nn.Module):
         sa_radii: tuple[float, ...],
         image_size: int,
         descriptor_dim: int = 0,
+        prior_dim: int = 0,
     ) -> None:
         super().__init__()
         self.image_size = image_size
@@ -52,6 +53,15 @@ class WaldoNet(nn.Module):
         self.descriptor_embed = (
             nn.Sequential(nn.Linear(descriptor_dim, width), nn.GELU(), nn.Linear(width, width)) if descriptor_dim > 0 else None
         )
+        # the registration prior's features (waldo.prior), added to the coarse stage's input; the
+        # last layer starts at zero, so a network grafted onto trained weights starts as they were
+        self.prior_dim = prior_dim
+        self.prior_embed = (
+            nn.Sequential(nn.Linear(prior_dim, width), nn.GELU(), nn.Linear(width, width)) if prior_dim > 0 else None
+        )
+        if self.prior_embed is not None:
+            nn.init.zeros_(self.prior_embed[2].weight)
+            nn.init.zeros_(self.prior_embed[2].bias)
         self.coarse_in = nn.Linear(width, width)
         self.dense_in = nn.Linear(width, dense_width)
         self.coarse_geo = GeometricStructureEmbedding(embed_dim, sigma_d, sigma_a_deg, angle_k)
@@ -93,15 +103,27 @@ class WaldoNet(nn.Module):
         nrm_m: torch.Tensor,
         all_blocks: bool = True,
         geo_m: torch.Tensor | None = None,
+        prior_o: torch.Tensor | None = None,
+        prior_m: torch.Tensor | None = None,
     ) -> list[torch.Tensor]:
         """Coarse assignment logits per block, (B, 1+No, 1+Nm), from embeddings and geometry.
 
         ``geo_m``: the model side's ``coarse_geometry`` when cached (it is fixed per object).
+        ``prior_o`` / ``prior_m``: (B, N, prior_dim) registration-prior features of the coarse
+        points (``waldo.prior.prior_features``), required by a network built with a prior.
         """
         geo_o = self.coarse_geo(pts_o, nrm_o)
         if geo_m is None:
             geo_m = self.coarse_geo(pts_m, nrm_m)
-        return self.coarse(self.coarse_in(emb_o), self.coarse_in(emb_m), geo_o, geo_m, all_blocks=all_blocks)
+        x_o, x_m = self.coarse_in(emb_o), self.coarse_in(emb_m)
+        if self.prior_embed is not None:
+            for name, f in (("prior_o", prior_o), ("prior_m", prior_m)):
+                if f is None or f.shape[-1] != self.prior_dim:
+                    raise ValueError(f"this network reads {self.prior_dim}-d registration-prior features; {name} is "
+                                     f"{None if f is None else tuple(f.shape)}")
+            x_o = x_o + self.prior_embed(prior_o.to(x_o.dtype))
+            x_m = x_m + self.prior_embed(prior_m.to(x_m.dtype))
+        return self.coarse(x_o, x_m, geo_o, geo_m, all_blocks=all_blocks)
 
     def coarse_geometry(self, pts: torch.Tensor, nrm: torch.Tensor) -> torch.Tensor:
         """Geometric structure embedding (B, N, N, E) of a coarse set."""

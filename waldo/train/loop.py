@@ -545,7 +545,12 @@ def _fork(parent: Path, ckpt_path: Path, cfg_dict: dict[str, Any], waldo_cfg: Wa
     if not parent.is_file():
         raise ConfigError(f"--init-from {parent}: no such checkpoint (a run's checkpoint.pt, or shipped weights)")
     state = _parent_state(parent, cfg_dict)
-    mismatch = architecture_mismatch(config_from_dict(state["waldo_config"]), waldo_cfg)
+    parent_waldo = config_from_dict(state["waldo_config"])
+    mismatch = architecture_mismatch(parent_waldo, waldo_cfg)
+    grafted: list[str] = []
+    if mismatch == ["matcher.registration_prior: False vs True"]:
+        state, grafted = _graft_prior(state, parent_waldo, waldo_cfg)
+        mismatch = []
     if mismatch:
         raise ConfigError(
             f"--init-from {parent}: its network differs in {mismatch}; "
@@ -559,11 +564,30 @@ def _fork(parent: Path, ckpt_path: Path, cfg_dict: dict[str, Any], waldo_cfg: Wa
     differs = [d for d in _dict_diff(parent_cfg, cfg_dict) if d.split(":")[0].split(".")[0] not in EXECUTION_FIELDS]
     info = {"path": str(parent), "step": int(state["step"]), "differs": differs,
             "optimizer_state": state["optimizer"] is not None}
+    if grafted:
+        info["grafted"] = grafted
     state["train_config"] = cfg_dict
     state["forked_from"] = info
     _atomic_torch_save(state, ckpt_path)
     logger.info("forked %s at step %d into %s (differs: %s)", parent, info["step"], ckpt_path.parent, differs or "nothing")
     return info
+
+
+def _graft_prior(state: dict[str, Any], parent_waldo: WaldoConfig, waldo_cfg: WaldoConfig) -> tuple[dict[str, Any], list[str]]:
+    """A parent without the registration prior, grafted onto this run's network that reads one:
+    every parent parameter is kept, the prior's embedding is new (its last layer starts at zero,
+    so the grafted network computes what the parent did), and the optimiser starts afresh. The
+    run continues with the parent's estimator config plus the prior (and this run's prior_runs)."""
+    d = config_to_dict(parent_waldo)
+    d["matcher"]["registration_prior"] = True
+    d["pipeline"]["prior_runs"] = waldo_cfg.pipeline.prior_runs
+    child_cfg = config_from_dict(d)
+    net = build_network(child_cfg, seed=0)
+    missing, unexpected = net.load_state_dict(state["model"], strict=False)
+    if unexpected or any(not k.startswith("prior_embed.") for k in missing):
+        raise ConfigError(f"cannot graft the registration prior: missing {missing[:5]}, unexpected {unexpected[:5]}")
+    state = dict(state, model=net.state_dict(), optimizer=None, waldo_config=d)
+    return state, sorted(missing)
 
 
 def _parent_state(parent: Path, cfg_dict: dict[str, Any]) -> dict[str, Any]:

@@ -1,0 +1,99 @@
+"""The registration prior (waldo.prior): pose recovery, features, determinism, the network's use of it."""
+
+import numpy as np
+import pytest
+import torch
+from conftest import with_tiny_backbone
+
+from waldo.config import preset
+from waldo.errors import ObservationError
+from waldo.matching import build_training_sample, coarse_prior_features, forward_train
+from waldo.model.factory import build_network
+from waldo.prior import PRIOR_DIM, RegistrationPrior, model_reference, prior_features, registration_prior
+
+# the patterned box's geometric symmetries (180 degrees about each axis)
+_BOX_SYMS = [np.diag(d) for d in ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))]
+
+
+def _angle_deg(Ra, Rb):
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
+
+
+@pytest.fixture(scope="module")
+def sample(box_scene):
+    cfg = preset("waldo")
+    return build_training_sample(
+        box_scene.observation, box_scene.model, box_scene.R_gt, box_scene.t_gt_mm, cfg, np.random.default_rng(0)
+    )
+
+
+def test_prior_recovers_the_pose_up_to_the_box_symmetries(sample):
+    prior = sample.prior
+    assert prior is not None and prior.found and prior.fitness > 0.5
+    err = min(_angle_deg(prior.R, sample.R_gt @ S) for S in _BOX_SYMS)
+    assert err < 15.0
+    # the observed points land on the model under the prior: most are close to it
+    feats = prior_features(prior, sample.obs.points, "obs", sample.model.points)
+    assert feats.shape == (len(sample.obs.points), PRIOR_DIM) and feats.dtype == np.float32
+    assert np.median(feats[:, -2]) > 0.5 and (feats[:, -1] == 1).all()
+
+
+def test_same_seed_same_prior_and_other_seeds_draw_anew(box_scene, sample):
+    ref_pts, ref_nrm = model_reference(box_scene.model)
+    assert model_reference(box_scene.model)[0] is ref_pts  # cached: one array per object
+    a = registration_prior(sample.obs.points, sample.obs.normals, ref_pts, ref_nrm, runs=2, seed=5)
+    b = registration_prior(sample.obs.points, sample.obs.normals, ref_pts, ref_nrm, runs=2, seed=5)
+    assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and a.fitness == b.fitness
+
+
+def test_features_of_corresponding_points_agree_under_the_true_pose():
+    rng = np.random.default_rng(1)
+    model = rng.normal(size=(300, 3))
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    R = q * np.sign(np.linalg.det(q))
+    t = np.array([0.2, -0.1, 0.3])
+    obs = model[:150] @ R.T + t
+    prior = RegistrationPrior(R=R, t=t, fitness=1.0, found=True)
+    f_o = prior_features(prior, obs, "obs", model)
+    f_m = prior_features(prior, model[:150], "model", obs)
+    np.testing.assert_allclose(f_o, f_m, atol=1e-5)  # same place on the object: the same features
+    far = prior_features(prior, obs + 5.0, "obs", model)
+    assert far[:, -2].max() < 1e-3  # nothing of the model there: closeness 0
+    none = RegistrationPrior(R=np.eye(3), t=np.zeros(3), fitness=0.0, found=False)
+    assert not prior_features(none, obs, "obs", model).any()
+    with pytest.raises(ValueError, match="side"):
+        prior_features(prior, obs, "camera", model)
+
+
+def test_bad_clouds_are_refused_and_tiny_ones_give_no_prior():
+    pts = np.zeros((10, 3))
+    with pytest.raises(ObservationError, match="finite"):
+        registration_prior(np.full((10, 3), np.nan), pts, pts, pts)
+    tiny = registration_prior(np.zeros((3, 3)), np.tile([0, 0, 1.0], (3, 1)), np.random.default_rng(0).normal(size=(200, 3)),
+                              np.tile([0, 0, 1.0], (200, 1)))
+    assert not tiny.found
+
+
+def test_network_reads_the_prior_and_starts_as_without_it(sample):
+    """The prior's embedding starts at zero (a graft onto trained weights changes nothing until it
+    learns), gets gradient from the loss, and a network with a prior refuses to run without one."""
+    cfg = with_tiny_backbone(preset("waldo"))
+    net = build_network(cfg, seed=0)
+    assert net.prior_embed is not None
+    out = forward_train(net, [sample], sample.R_gt[None], sample.t_gt[None], cfg, np.random.default_rng(0))
+    out.coarse_logits[-1].logsumexp(-1).mean().backward()
+    assert net.prior_embed[2].weight.grad.abs().sum() > 0
+    no_prior = build_network(cfg.replace(**{"matcher.registration_prior": False}), seed=0)
+    missing, unexpected = no_prior.load_state_dict(net.state_dict(), strict=False)
+    assert not missing and all(k.startswith("prior_embed.") for k in unexpected)
+    with torch.no_grad():
+        a = forward_train(net, [sample], sample.R_gt[None], sample.t_gt[None], cfg, np.random.default_rng(0)).coarse_logits[-1]
+        b = forward_train(no_prior, [sample], sample.R_gt[None], sample.t_gt[None], cfg.replace(**{"matcher.registration_prior": False}),
+                          np.random.default_rng(0)).coarse_logits[-1]
+    torch.testing.assert_close(a, b)
+    f = coarse_prior_features(sample.prior, sample.obs.points, sample.model.points, np.arange(4), np.arange(4))
+    emb = torch.zeros(1, 4, cfg.matcher.width)
+    pts = torch.as_tensor(sample.obs.points[:4])[None]
+    with pytest.raises(ValueError, match="registration-prior"):
+        net.coarse_logits(emb, pts, pts, emb, pts, pts)
+    assert f[0].shape == (4, PRIOR_DIM)

@@ -1,0 +1,202 @@
+"""A training-free registration prior for the coarse stage: FPFH + RANSAC, read as point features.
+
+The paper's coarse matcher starts from pretrained foundation features (DINOv2 in SAM-6D and
+WALDO) that already say roughly *where on the object* a pixel lies. Nothing pretrained can be
+had here, and the descriptors this project tried instead carry too little of that signal for a
+2-core CPU to learn from (``waldo/train/README.md``: plain FPFH nearest neighbour finds the right
+region for ~15 % of the points, and 4,000 samples do not teach the matcher more). This module
+gives the matcher that "where" signal without any training:
+
+1. Global registration of the observed cloud to the model cloud (Open3D's RANSAC on FPFH
+   correspondences, Rusu et al. 2009), on voxel grids of both clouds in normalised units,
+   ``runs`` times with different seeds; the run with the highest inlier fitness is kept.
+2. Every point is described in the model frame under that pose: an observed point p by the
+   model coordinates R^T (p - t) it would have, a model point m by its own coordinates m; each
+   also by how close it comes to the other cloud under the pose (an observed point far from the
+   model is background or a failed prior; a model point far from every observed point is
+   occluded or faces away). Coordinates enter as Fourier features, so "same place on the object"
+   is a dot product the matcher can read from its first step.
+
+The prior is a feature, not a pose: the network still matches, tokens, hypotheses, sampling and
+refinement run as the paper's, and a wrong prior (symmetric look-alikes, heavy occlusion) is one
+input among the learnt ones. ``sam6d`` gets the same prior, so the two presets still differ only
+in WALDO's extensions. Randomness: Open3D's global generator, seeded per run from ``seed``, on one
+thread, so the same input gives the same prior.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from waldo.descriptors import FPFH_BINS, VOXEL, open3d_threads
+from waldo.errors import ObservationError
+from waldo.types import ObjectModel
+
+__all__ = ["PRIOR_DIM", "RegistrationPrior", "model_reference", "registration_prior", "prior_features"]
+
+#: Fourier frequencies (cycles per radius) of the coordinate features: 0.25 resolves the object's
+#: halves, 4 resolves ~0.1 radius, finer than the 0.2-radius coarse correspondence tolerance.
+FREQUENCIES = (0.25, 0.5, 1.0, 2.0, 4.0)
+#: coordinates (3 x sin/cos x frequencies), closeness to the other cloud, prior-found flag
+PRIOR_DIM = 3 * 2 * len(FREQUENCIES) + 2
+#: FPFH radii of the registration (normalised units), as the descriptor recipe's
+RADII = (0.2, 0.4)
+#: RANSAC inlier distance and the closeness scale (normalised units; 0.15 = the label threshold)
+INLIER_DISTANCE = 0.15
+RANSAC_ITERATIONS = 50_000
+RANSAC_CONFIDENCE = 0.999
+MIN_VOXELS = 6
+
+_MODEL_CACHE: OrderedDict[int, tuple[np.ndarray, object, object]] = OrderedDict()
+_MODEL_CACHE_SIZE = 64
+_REFERENCE_CACHE: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+
+
+@dataclass(frozen=True)
+class RegistrationPrior:
+    """A global-registration pose in normalised units: p_obs = R p_model + t.
+
+    found: False when a cloud was too small to register (R, t are then identity / zero and the
+    features carry only the flag). fitness: share of observed voxels within ``INLIER_DISTANCE``
+    of the model under the pose (Open3D's RANSAC fitness).
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    fitness: float
+    found: bool
+
+
+def model_reference(model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
+    """The whole model cloud (every template point) in normalised units, with its normals: the
+    registration target, the same array for an object every time it is asked (cached), so
+    training (whose model clouds hold only some views) and inference register against the same
+    cloud and the model side's features are computed once."""
+    key = id(model.points_mm)
+    hit = _REFERENCE_CACHE.get(key)
+    if hit is not None and hit[0] is model.points_mm:
+        _REFERENCE_CACHE.move_to_end(key)
+        return hit[1], hit[2]
+    pts = (np.asarray(model.points_mm, dtype=np.float64) / model.radius_mm).astype(np.float32)
+    nrm = np.asarray(model.normals, dtype=np.float32)
+    _REFERENCE_CACHE[key] = (model.points_mm, pts, nrm)
+    while len(_REFERENCE_CACHE) > _MODEL_CACHE_SIZE:
+        _REFERENCE_CACHE.popitem(last=False)
+    return pts, nrm
+
+
+def _voxel_fpfh(points: np.ndarray, normals: np.ndarray) -> tuple[object, object]:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    cloud = o3d.geometry.PointCloud()
+    cloud.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
+    cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    cloud = cloud.voxel_down_sample(VOXEL)
+    cloud.normalize_normals()
+    feats = [
+        np.asarray(reg.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamRadius(radius=r)).data) for r in RADII
+    ]
+    feature = reg.Feature()
+    # Hellinger mapping (as waldo.descriptors): histogram distances become Euclidean ones
+    feature.data = np.sqrt(np.clip(np.concatenate(feats, axis=0), 0.0, None) / 100.0)
+    assert feature.data.shape[0] == FPFH_BINS * len(RADII)
+    return cloud, feature
+
+
+def _model_side(model_points: np.ndarray, model_normals: np.ndarray) -> tuple[object, object]:
+    key = id(model_points)
+    hit = _MODEL_CACHE.get(key)
+    if hit is not None and hit[0] is model_points:
+        _MODEL_CACHE.move_to_end(key)
+        return hit[1], hit[2]
+    cloud, feature = _voxel_fpfh(model_points, model_normals)
+    _MODEL_CACHE[key] = (model_points, cloud, feature)  # the array is held: its id stays unique
+    while len(_MODEL_CACHE) > _MODEL_CACHE_SIZE:
+        _MODEL_CACHE.popitem(last=False)
+    return cloud, feature
+
+
+def registration_prior(
+    obs_points: np.ndarray,
+    obs_normals: np.ndarray,
+    model_points: np.ndarray,
+    model_normals: np.ndarray,
+    runs: int = 3,
+    seed: int = 0,
+) -> RegistrationPrior:
+    """The best of ``runs`` FPFH-RANSAC registrations of the observed cloud to the model cloud.
+
+    obs_points / obs_normals: (No, 3) normalised observation frame (normals towards the camera);
+    model_points / model_normals: (Nm, 3) model frame / radius (normals outwards). The model
+    side's voxel grid and features are cached by the identity of ``model_points`` (pass the same
+    array for the same object).
+    """
+    import open3d as o3d
+
+    for name, a in (("obs_points", obs_points), ("obs_normals", obs_normals), ("model_points", model_points), ("model_normals", model_normals)):
+        arr = np.asarray(a)
+        if arr.ndim != 2 or arr.shape[1] != 3 or not np.isfinite(arr).all():
+            raise ObservationError(f"registration_prior: {name} must be finite (N, 3); got shape {arr.shape}")
+    if runs < 1:
+        raise ValueError(f"registration_prior: runs={runs} must be >= 1")
+    none = RegistrationPrior(R=np.eye(3), t=np.zeros(3), fitness=0.0, found=False)
+    reg = o3d.pipelines.registration
+    with open3d_threads(1):  # Open3D's threaded RANSAC is not reproducible
+        obs_cloud, obs_feat = _voxel_fpfh(obs_points, obs_normals)
+        mdl_cloud, mdl_feat = _model_side(model_points, model_normals)
+        if len(obs_cloud.points) < MIN_VOXELS or len(mdl_cloud.points) < MIN_VOXELS:
+            return none
+        best = None
+        for run in range(runs):
+            o3d.utility.random.seed(int(seed * 7919 + run) % (2**31 - 1))
+            res = reg.registration_ransac_based_on_feature_matching(
+                obs_cloud, mdl_cloud, obs_feat, mdl_feat, False, INLIER_DISTANCE,
+                reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(INLIER_DISTANCE)],
+                reg.RANSACConvergenceCriteria(RANSAC_ITERATIONS, RANSAC_CONFIDENCE),
+            )
+            if best is None or res.fitness > best.fitness:
+                best = res
+    if best is None or best.fitness <= 0.0:
+        return none
+    T = np.asarray(best.transformation)  # observation -> model
+    R_om, t_om = T[:3, :3], T[:3, 3]
+    # invert to the pose convention used everywhere: p_obs = R p_model + t
+    return RegistrationPrior(R=R_om.T.copy(), t=-(R_om.T @ t_om), fitness=float(best.fitness), found=True)
+
+
+def _fourier(x: np.ndarray) -> np.ndarray:
+    ang = 2.0 * np.pi * x[:, :, None] * np.asarray(FREQUENCIES)[None, None]  # (N, 3, F)
+    return np.concatenate([np.sin(ang), np.cos(ang)], axis=2).reshape(len(x), -1)
+
+
+def prior_features(
+    prior: RegistrationPrior, points: np.ndarray, side: str, other_points: np.ndarray
+) -> np.ndarray:
+    """(N, PRIOR_DIM) float32 features of ``points`` on ``side`` ("obs" or "model").
+
+    obs: points in the normalised observation frame, described by R^T (p - t) and their
+    distance to ``other_points`` (the model cloud, model frame); model: points in the model frame,
+    described by themselves and the distance of R m + t to ``other_points`` (the observed cloud).
+    Closeness is exp(-(d / 0.15)^2). Without a prior every feature is 0, the flag too.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    n = len(pts)
+    if not prior.found:
+        return np.zeros((n, PRIOR_DIM), dtype=np.float32)
+    if side == "obs":
+        coords = (pts - prior.t) @ prior.R  # rows of R^T (p - t)
+        d, _ = cKDTree(np.asarray(other_points, dtype=np.float64)).query(coords, k=1)
+    elif side == "model":
+        coords = pts
+        d, _ = cKDTree(np.asarray(other_points, dtype=np.float64)).query(pts @ prior.R.T + prior.t, k=1)
+    else:
+        raise ValueError(f"prior_features: side={side!r}; expected 'obs' or 'model'")
+    close = np.exp(-((d / INLIER_DISTANCE) ** 2))
+    out = np.concatenate([_fourier(coords), close[:, None], np.ones((n, 1))], axis=1)
+    return out.astype(np.float32)
