@@ -19,6 +19,9 @@ tau, token row and column at index 0); ``out.*_idx`` the sampled indices into th
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +60,7 @@ __all__ = [
     "dense_logits_under_poses",
     "build_training_sample",
     "forward_train",
+    "TemplateFeatureCache",
     "observation_prior",
     "coarse_prior_features",
 ]
@@ -368,6 +372,48 @@ def build_training_sample(
     )
 
 
+class TemplateFeatureCache:
+    """Feature maps of template crops under a frozen backbone, keyed by the crop's bytes (a bounded
+    LRU: ``capacity`` maps of C x h x w floats each, ~100 kB at 224 px)."""
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self.capacity = capacity
+        self._maps: OrderedDict[bytes, torch.Tensor] = OrderedDict()
+        self.hits = 0
+        self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._maps)
+
+    def get(self, key: bytes) -> torch.Tensor | None:
+        hit = self._maps.get(key)
+        if hit is not None:
+            self._maps.move_to_end(key)
+        return hit
+
+    def put(self, key: bytes, fmap: torch.Tensor) -> None:
+        self._maps[key] = fmap
+        while len(self._maps) > self.capacity:
+            self._maps.popitem(last=False)
+
+
+def _cached_template_maps(
+    net: WaldoNet, crops: np.ndarray, cache: TemplateFeatureCache, device: torch.device | str
+) -> torch.Tensor:
+    keys = [hashlib.blake2b(np.ascontiguousarray(c).tobytes(), digest_size=16).digest() for c in crops]
+    maps: list[torch.Tensor | None] = [cache.get(k) for k in keys]
+    todo = [i for i, fm in enumerate(maps) if fm is None]
+    cache.hits += len(crops) - len(todo)
+    cache.misses += len(todo)
+    if todo:
+        with torch.no_grad():
+            new = net.encode_images(images_to_tensor(crops[todo], device))
+        for j, i in enumerate(todo):
+            maps[i] = new[j]
+            cache.put(keys[i], new[j])
+    return torch.stack([fm for fm in maps if fm is not None])
+
+
 @dataclass(frozen=True)
 class TrainingOutputs:
     """Every block's logits and the sampled indices of a training batch.
@@ -392,18 +438,32 @@ def forward_train(
     config: WaldoConfig,
     rng: np.random.Generator,
     device: torch.device | str = "cpu",
+    template_cache: TemplateFeatureCache | None = None,
+    with_dense: bool = True,
 ) -> TrainingOutputs:
     """Full forward of a batch with every block's logits; the dense stage runs from the given
     initial poses (B, 3, 3) / (B, 3) (normalised; GT plus noise in training). Dense sets are
-    sampled as at inference (from the detached coarse probabilities)."""
+    sampled as at inference (from the detached coarse probabilities).
+
+    A frozen backbone (no parameter requires grad) runs without gradients, and with a
+    ``template_cache`` each template crop goes through it once per run: a template's crop is the
+    same in every sample of its object, so its feature map is too. ``with_dense=False`` stops
+    after the coarse stage (``dense_logits`` empty, dense indices of width 0): a coarse-only phase."""
     m = config.matcher
     B = len(samples)
-    obs_maps = net.encode_images(images_to_tensor(np.stack([s.obs.crop for s in samples]), device))
+    frozen = not any(p.requires_grad for p in net.backbone.parameters())
+    with torch.no_grad() if frozen else contextlib.nullcontext():
+        obs_maps = net.encode_images(images_to_tensor(np.stack([s.obs.crop for s in samples]), device))
     model_crops, offsets = [], []
     for s in samples:
         offsets.append(sum(len(c) for c in model_crops))
         model_crops.append(s.model.crops)
-    model_maps = net.encode_images(images_to_tensor(np.concatenate(model_crops), device))
+    crops = np.concatenate(model_crops)
+    if frozen and template_cache is not None:
+        model_maps = _cached_template_maps(net, crops, template_cache, device)
+    else:
+        with torch.no_grad() if frozen else contextlib.nullcontext():
+            model_maps = net.encode_images(images_to_tensor(crops, device))
     No = len(samples[0].obs.points)
     emb_o = net.point_features(
         obs_maps, torch.arange(B, device=device)[:, None].expand(B, No),
@@ -439,6 +499,12 @@ def forward_train(
         gather(emb_o, ci_o), gather(P_o, ci_o), gather(N_o, ci_o), gather(emb_m, ci_m), gather(P_m, ci_m), gather(N_m, ci_m),
         prior_o=prior_o, prior_m=prior_m,
     )
+    if not with_dense:
+        empty = np.zeros((B, 0), dtype=np.int64)
+        return TrainingOutputs(
+            coarse_logits=tuple(coarse), dense_logits=(), obs_coarse_idx=ci_o, model_coarse_idx=ci_m,
+            obs_dense_idx=empty, model_dense_idx=empty,
+        )
     di_o, di_m, sp_o, sp_m = [], [], [], []
     groups_o: list[list[np.ndarray]] = [[] for _ in m.sa_radii]
     groups_m: list[list[np.ndarray]] = [[] for _ in m.sa_radii]

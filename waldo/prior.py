@@ -9,13 +9,17 @@ gives the matcher that "where" signal without any training:
 
 1. Global registration of the observed cloud to the model cloud (Open3D's RANSAC on FPFH
    correspondences, Rusu et al. 2009), on voxel grids of both clouds in normalised units,
-   ``runs`` times with different seeds; the run with the highest inlier fitness is kept.
+   ``runs`` times with different seeds; each run is refined by point-to-plane ICP (0.1 then 0.04
+   radius) and scored as the ``fpfh-icp`` baseline scores its hypotheses (ICP fitness x
+   (1 - rmse / distance)); the best run is kept. On 100 unseen validation samples the ICP score
+   picks better than RANSAC's own fitness (0.52 against 0.48 coarse correspondence accuracy at
+   3 runs; ``waldo/train/README.md``, sixth session).
 2. Every point is described in the model frame under that pose: an observed point p by the
    model coordinates R^T (p - t) it would have, a model point m by its own coordinates m; each
    also by how close it comes to the other cloud under the pose (an observed point far from the
    model is background or a failed prior; a model point far from every observed point is
-   occluded or faces away). Coordinates enter as Fourier features, so "same place on the object"
-   is a dot product the matcher can read from its first step.
+   occluded or faces away). Coordinates enter as Fourier features (sin / cos at five
+   frequencies), so "same place on the object" is a similarity a small MLP can read.
 
 The prior is a feature, not a pose: the network still matches, tokens, hypotheses, sampling and
 refinement run as the paper's, and a wrong prior (symmetric look-alikes, heavy occlusion) is one
@@ -47,6 +51,9 @@ PRIOR_DIM = 3 * 2 * len(FREQUENCIES) + 2
 RADII = (0.2, 0.4)
 #: RANSAC inlier distance and the closeness scale (normalised units; 0.15 = the label threshold)
 INLIER_DISTANCE = 0.15
+#: the two point-to-plane ICP stages that refine and score each RANSAC run (normalised units)
+ICP_DISTANCES = (0.1, 0.04)
+ICP_ITERATIONS = 20
 RANSAC_ITERATIONS = 50_000
 RANSAC_CONFIDENCE = 0.999
 MIN_VOXELS = 6
@@ -61,8 +68,8 @@ class RegistrationPrior:
     """A global-registration pose in normalised units: p_obs = R p_model + t.
 
     found: False when a cloud was too small to register (R, t are then identity / zero and the
-    features carry only the flag). fitness: share of observed voxels within ``INLIER_DISTANCE``
-    of the model under the pose (Open3D's RANSAC fitness).
+    features carry only the flag). fitness: the kept run's score, ICP fitness (share of observed
+    voxels within 0.04 radius of the model) x (1 - inlier rmse / 0.04), in [0, 1].
     """
 
     R: np.ndarray
@@ -151,7 +158,7 @@ def registration_prior(
         mdl_cloud, mdl_feat = _model_side(model_points, model_normals)
         if len(obs_cloud.points) < MIN_VOXELS or len(mdl_cloud.points) < MIN_VOXELS:
             return none
-        best = None
+        best_T, best_score = None, 0.0
         for run in range(runs):
             o3d.utility.random.seed(int(seed * 7919 + run) % (2**31 - 1))
             res = reg.registration_ransac_based_on_feature_matching(
@@ -160,14 +167,22 @@ def registration_prior(
                 [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(INLIER_DISTANCE)],
                 reg.RANSACConvergenceCriteria(RANSAC_ITERATIONS, RANSAC_CONFIDENCE),
             )
-            if best is None or res.fitness > best.fitness:
-                best = res
-    if best is None or best.fitness <= 0.0:
+            T = res.transformation
+            for dist in ICP_DISTANCES:
+                icp = reg.registration_icp(
+                    obs_cloud, mdl_cloud, dist, T, reg.TransformationEstimationPointToPlane(),
+                    reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS),
+                )
+                T = icp.transformation
+            score = float(icp.fitness) * max(0.0, 1.0 - float(icp.inlier_rmse) / ICP_DISTANCES[-1])
+            if best_T is None or score > best_score:
+                best_T, best_score = np.asarray(T), score
+    if best_T is None or best_score <= 0.0:
         return none
-    T = np.asarray(best.transformation)  # observation -> model
+    T = best_T  # observation -> model
     R_om, t_om = T[:3, :3], T[:3, 3]
     # invert to the pose convention used everywhere: p_obs = R p_model + t
-    return RegistrationPrior(R=R_om.T.copy(), t=-(R_om.T @ t_om), fitness=float(best.fitness), found=True)
+    return RegistrationPrior(R=R_om.T.copy(), t=-(R_om.T @ t_om), fitness=best_score, found=True)
 
 
 def _fourier(x: np.ndarray) -> np.ndarray:

@@ -66,6 +66,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="samples drawn from one generated scene (default 1; the shipped weights used 2)",
     )
     parser.add_argument("--lr", type=float, default=3e-4, help="AdamW learning rate after warm-up (default 3e-4)")
+    parser.add_argument(
+        "--prior-lr-mult", type=float, default=1.0, metavar="M",
+        help="learning-rate multiplier of the registration prior's embedding (default 1; a graft onto trained weights wants ~10-30)",
+    )
+    parser.add_argument(
+        "--freeze-backbone", action="store_true",
+        help="train all but the image backbone (no gradients through it; template features computed once and cached)",
+    )
+    parser.add_argument(
+        "--stages", choices=("all", "coarse"), default="all",
+        help="train every stage (default) or only the coarse path, leaving the dense stage as it is",
+    )
     parser.add_argument("--checkpoint-every", type=int, default=50, metavar="K", help="steps between checkpoints (default 50)")
     parser.add_argument("--procedural", type=int, default=40, metavar="N", help="procedural training shapes (default 40)")
     parser.add_argument("--width", type=int, default=640, help="training image width (default 640)")
@@ -307,6 +319,9 @@ def _run(args: argparse.Namespace) -> int:
         seed=args.seed,
         device=args.device,
         lr=args.lr,
+        prior_lr_mult=args.prior_lr_mult,
+        freeze_backbone=args.freeze_backbone,
+        stages=args.stages,
         checkpoint_every=args.checkpoint_every,
         validate_every=args.validate_every,
         workers=args.workers,

@@ -29,7 +29,7 @@ def sample(box_scene):
 
 def test_prior_recovers_the_pose_up_to_the_box_symmetries(sample):
     prior = sample.prior
-    assert prior is not None and prior.found and prior.fitness > 0.5
+    assert prior is not None and prior.found and 0.2 < prior.fitness <= 1.0
     err = min(_angle_deg(prior.R, sample.R_gt @ S) for S in _BOX_SYMS)
     assert err < 15.0
     # the observed points land on the model under the prior: most are close to it

@@ -167,3 +167,21 @@ def test_fork_grafts_the_registration_prior_onto_weights_without_one(world_facto
     assert record["forked_from"]["grafted"] and all(k.startswith("prior_embed.") for k in record["forked_from"]["grafted"])
     net, cfg, _ = load_checkpoint(fork / "final.pt")
     assert cfg.matcher.registration_prior and net.prior_embed is not None
+
+
+def test_coarse_phase_with_a_frozen_backbone_changes_only_the_coarse_path(world_factory, full_run, tmp_path):
+    """``freeze_backbone`` + ``stages="coarse"``: the backbone and the dense stage keep the parent's
+    weights exactly, the coarse path learns, and the curves carry no dense loss."""
+    parent = full_run[1].weights_path
+    fork = tmp_path / "coarse_phase"
+    train(world_factory, fork, _cfg(5, freeze_backbone=True, stages="coarse", prior_lr_mult=10.0), tiny_config(),
+          progress=False, init_from=parent)
+    before, _, _ = load_checkpoint(parent)
+    after, _, _ = load_checkpoint(fork / "final.pt")
+    a, b = before.state_dict(), after.state_dict()
+    frozen = [k for k in a if k.startswith(("backbone.", "dense_in.", "dense_geo.", "position.", "dense."))]
+    assert frozen and all(torch.equal(a[k], b[k]) for k in frozen)
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("coarse."))
+    assert np.isnan(read_curves(fork / "curves.csv")["loss_dense"]).all()
+    with pytest.raises(ConfigError, match="stages"):
+        TrainConfig(stages="dense")

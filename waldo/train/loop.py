@@ -46,7 +46,7 @@ from waldo.augment import AugmentConfig
 from waldo.checkpoint import architecture_mismatch, save_checkpoint
 from waldo.config import WaldoConfig, config_from_dict, config_to_dict
 from waldo.errors import ConfigError, WeightsError
-from waldo.matching import forward_train
+from waldo.matching import TemplateFeatureCache, forward_train
 from waldo.model.factory import build_network, count_parameters
 from waldo.train.data import BatchStream, DataConfig, TrainBatch, TrainingWorld
 from waldo.train.loss import BlockLogits, LossBreakdown, LossConfig, multi_block_loss
@@ -103,6 +103,17 @@ class TrainConfig:
     frame_cache: int = 8
     torch_threads: int | None = None  # default: every core (data workers are mostly idle: a step costs far more)
     validate_every: int = 0  # steps between validation diagnostics (0: only at the end, when sets are given)
+    # learning-rate multiplier of the registration prior's embedding (``prior_embed``): a graft
+    # adds it, zero-initialised, to a trained network, and at the base rate it grows too slowly
+    prior_lr_mult: float = 1.0
+    # train everything but the image backbone, which runs without gradients (and in eval mode, so
+    # its batch-norm statistics stay); template feature maps are then computed once per template
+    # and cached: a step costs a fraction (the backbone passes dominated it on the CPU)
+    freeze_backbone: bool = False
+    # "all" (the paper's joint training) or "coarse": only the coarse path (point embeddings, prior,
+    # coarse matcher) learns, the dense stage is neither run nor changed (a coarse-only phase on
+    # trained weights: the registration prior reaches only the coarse stage)
+    stages: str = "all"
     data: DataConfig = field(default_factory=DataConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -110,6 +121,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.steps < 0 or self.checkpoint_every < 1 or self.warmup_steps < 0 or self.validate_every < 0:
             raise ConfigError("TrainConfig needs steps >= 0, checkpoint_every >= 1, warmup_steps >= 0 and validate_every >= 0")
+        if self.stages not in ("all", "coarse"):
+            raise ConfigError(f"TrainConfig stages={self.stages!r}; expected 'all' or 'coarse'")
+        if not self.prior_lr_mult > 0:
+            raise ConfigError(f"TrainConfig prior_lr_mult={self.prior_lr_mult} must be > 0")
         if not self.lr > 0 or self.grad_clip <= 0 or self.weight_decay < 0:
             raise ConfigError(f"TrainConfig lr={self.lr}, grad_clip={self.grad_clip}, weight_decay={self.weight_decay}: must be > 0 (decay >= 0)")
         if self.device not in ("cpu", "cuda"):
@@ -132,6 +147,29 @@ class TrainResult:
     weights_path: Path
 
 
+#: the dense stage's modules (frozen by ``stages="coarse"``)
+DENSE_MODULES = ("dense_in.", "dense_geo.", "position.", "dense.")
+
+
+def _optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW; the registration prior's embedding (if any) in a second group at ``prior_lr_mult``.
+    With ``freeze_backbone`` the backbone's parameters stop requiring grad and are left out."""
+    if cfg.freeze_backbone:
+        for p in net.backbone.parameters():
+            p.requires_grad_(False)
+    if cfg.stages == "coarse":
+        for name, p in net.named_parameters():
+            if name.startswith(DENSE_MODULES):
+                p.requires_grad_(False)
+    trainable = [(n, p) for n, p in net.named_parameters() if p.requires_grad]
+    prior = [p for n, p in trainable if n.startswith("prior_embed.")]
+    rest = [p for n, p in trainable if not n.startswith("prior_embed.")]
+    groups: list[dict[str, Any]] = [{"params": rest, "lr_mult": 1.0}]
+    if prior:
+        groups.append({"params": prior, "lr_mult": cfg.prior_lr_mult})
+    return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
 def _lr_at(cfg: TrainConfig, step: int) -> float:
     if cfg.warmup_steps == 0:
         return cfg.lr
@@ -151,12 +189,18 @@ def train_step(
     waldo_cfg: WaldoConfig,
     cfg: TrainConfig,
     device: torch.device,
+    template_cache: TemplateFeatureCache | None = None,
 ) -> LossBreakdown:
-    """One optimisation step on ``batch``: forward every block, Eq. 9 loss, clipped AdamW update."""
+    """One optimisation step on ``batch``: forward every block, Eq. 9 loss, clipped AdamW update.
+    ``template_cache``: feature maps of template crops (used when the backbone is frozen)."""
     net.train()
+    if cfg.freeze_backbone:
+        net.backbone.eval()
     rng = np.random.default_rng([cfg.seed, 7, batch.step])  # point sampling inside the forward
     samples = list(batch.samples)
-    out = forward_train(net, samples, batch.init_R, batch.init_t, waldo_cfg, rng, device)
+    out = forward_train(
+        net, samples, batch.init_R, batch.init_t, waldo_cfg, rng, device, template_cache, with_dense=cfg.stages == "all"
+    )
 
     def idx(a: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(a, dtype=torch.long, device=device)
@@ -171,10 +215,10 @@ def train_step(
     sym = torch.as_tensor(batch.symmetries, dtype=torch.float32, device=device)
     loss = multi_block_loss(blocks, obs_pts, model_pts, R, t, cfg.loss, sym)
     for group in optimizer.param_groups:
-        group["lr"] = _lr_at(cfg, batch.step)
+        group["lr"] = _lr_at(cfg, batch.step) * group.get("lr_mult", 1.0)
     optimizer.zero_grad(set_to_none=True)
     loss.total.backward()
-    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+    torch.nn.utils.clip_grad_norm_([p for p in net.parameters() if p.requires_grad], cfg.grad_clip)
     optimizer.step()
     return loss
 
@@ -331,7 +375,12 @@ def _final_losses(rows: list[list[float]], last: int = 20) -> dict[str, float]:
     if not rows:
         return {}
     tail = np.array(rows[-last:], dtype=np.float64)
-    return {name: float(np.nanmean(tail[:, i])) for i, name in enumerate(CURVE_COLUMNS) if name not in ("step", "lr")}
+    out = {}
+    for i, name in enumerate(CURVE_COLUMNS):
+        if name not in ("step", "lr"):
+            col = tail[:, i][np.isfinite(tail[:, i])]
+            out[name] = float(col.mean()) if len(col) else float("nan")  # e.g. no dense loss in a coarse phase
+    return out
 
 
 def train(
@@ -374,7 +423,7 @@ def train(
     torch.set_num_threads(threads)
     torch.manual_seed(cfg.seed)
     net = build_network(waldo_cfg, seed=cfg.seed).to(device)
-    optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimizer = _optimizer(net, cfg)
     start, rows, wall_before = 0, [], 0.0
     val_rows: list[dict[str, Any]] = []
     cfg_dict, waldo_dict = cfg.to_dict(), config_to_dict(waldo_cfg)
@@ -402,7 +451,7 @@ def train(
             logger.warning("resuming with the run's own estimator config; the requested one differs in %s", changed)
             waldo_cfg, waldo_dict = saved_waldo, state["waldo_config"]
             net = build_network(waldo_cfg, seed=cfg.seed).to(device)
-            optimizer = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+            optimizer = _optimizer(net, cfg)
         net.load_state_dict(state["model"])
         if state["optimizer"] is not None:  # None: forked from network-only weights
             optimizer.load_state_dict(state["optimizer"])
@@ -415,6 +464,7 @@ def train(
         logger.info("no checkpoint in %s: starting from step 0", out)
     logger.info("network: %d parameters; %d torch threads, %d data workers", count_parameters(net), threads, cfg.workers)
 
+    template_cache = TemplateFeatureCache() if cfg.freeze_backbone else None
     t0 = time.perf_counter()
 
     def wall() -> float:
@@ -478,7 +528,7 @@ def train(
                 t_wait = time.perf_counter()
                 batch = stream.next()
                 t_step = time.perf_counter()
-                loss = train_step(net, optimizer, batch, waldo_cfg, cfg, device)
+                loss = train_step(net, optimizer, batch, waldo_cfg, cfg, device, template_cache)
                 scalars = loss.scalars()
                 done = time.perf_counter()
                 rows.append(_row(step, _lr_at(cfg, step), scalars, batch, done - t_step, t_step - t_wait))
