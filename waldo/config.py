@@ -14,9 +14,10 @@ Presets:
 Deviation from the paper, for the 2-core CPU latency targets: dense sets hold 512 points per
 side (not 2048), the dense stage is 64 wide and the coarse stage 128 (SAM-6D: 256), and the
 backbone is a 6-block, 192-wide hybrid ViT (see ``BackboneConfig``/``MatcherConfig``). Since the
-fourth session both presets train with a 112 px image path and FPFH point descriptors
-(``matcher.descriptor_radii``) standing in for the paper's pretrained features; shipped weights keep
-the architecture they were trained with (``waldo.checkpoint.with_architecture_of``), so a preset's
+sixth session both presets train with a training-free registration prior on the coarse stage
+(``matcher.registration_prior``, ``waldo.prior``: FPFH-RANSAC model coordinates of each point) standing
+in for the "where on the object" signal of the paper's pretrained features; shipped weights keep the
+architecture they were trained with (``waldo.checkpoint.with_architecture_of``), so a preset's
 architecture decides what ``waldo-bench train`` builds, and its pipeline switches how any weights run.
 """
 

@@ -179,7 +179,7 @@ def test_coarse_phase_with_a_frozen_backbone_changes_only_the_coarse_path(world_
     before, _, _ = load_checkpoint(parent)
     after, _, _ = load_checkpoint(fork / "final.pt")
     a, b = before.state_dict(), after.state_dict()
-    frozen = [k for k in a if k.startswith(("backbone.", "dense_in.", "dense_geo.", "position.", "dense."))]
+    frozen = [k for k in a if k.startswith(("backbone.", "point_embed.", "dense_in.", "dense_geo.", "position.", "dense."))]
     assert frozen and all(torch.equal(a[k], b[k]) for k in frozen)
     assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("coarse."))
     assert np.isnan(read_curves(fork / "curves.csv")["loss_dense"]).all()

@@ -110,9 +110,9 @@ class TrainConfig:
     # its batch-norm statistics stay); template feature maps are then computed once per template
     # and cached: a step costs a fraction (the backbone passes dominated it on the CPU)
     freeze_backbone: bool = False
-    # "all" (the paper's joint training) or "coarse": only the coarse path (point embeddings, prior,
-    # coarse matcher) learns, the dense stage is neither run nor changed (a coarse-only phase on
-    # trained weights: the registration prior reaches only the coarse stage)
+    # "all" (the paper's joint training) or "coarse": only the coarse matcher and its own inputs
+    # (``COARSE_MODULES``) learn; the dense stage is neither run nor changed, nor is anything it reads
+    # (a coarse-only phase on trained weights: the registration prior reaches only the coarse stage)
     stages: str = "all"
     data: DataConfig = field(default_factory=DataConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -147,8 +147,10 @@ class TrainResult:
     weights_path: Path
 
 
-#: the dense stage's modules (frozen by ``stages="coarse"``)
-DENSE_MODULES = ("dense_in.", "dense_geo.", "position.", "dense.")
+#: what ``stages="coarse"`` trains: the coarse matcher and its inputs of its own. The point
+#: embedding also feeds the dense stage, so it stays frozen with it (training it on the coarse loss
+#: alone moved the dense stage's inputs: unseen dense corr 0.59 -> 0.56 in 100 steps).
+COARSE_MODULES = ("prior_embed.", "coarse_in.", "coarse_geo.", "coarse.")
 
 
 def _optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
@@ -159,7 +161,7 @@ def _optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
             p.requires_grad_(False)
     if cfg.stages == "coarse":
         for name, p in net.named_parameters():
-            if name.startswith(DENSE_MODULES):
+            if not name.startswith(COARSE_MODULES):
                 p.requires_grad_(False)
     trainable = [(n, p) for n, p in net.named_parameters() if p.requires_grad]
     prior = [p for n, p in trainable if n.startswith("prior_embed.")]
