@@ -68,8 +68,8 @@ def load(path: Path) -> dict[str, torch.Tensor]:
     return {k: torch.as_tensor(z[k]).float() for k in z.files}
 
 
-def coarse_forward(net, pool, idx, rng, nc=196, all_blocks=True):
-    B = len(idx)
+def coarse_sets(pool, idx, rng, nc=196):
+    """Farthest-point coarse indices of both sides, and a gather of any pool array at them."""
     ci_o = np.stack([farthest_point_sampling(pool["op"][i].numpy(), nc, rng) for i in idx])
     ci_m = np.stack([farthest_point_sampling(pool["mp"][i].numpy(), nc, rng) for i in idx])
 
@@ -77,6 +77,13 @@ def coarse_forward(net, pool, idx, rng, nc=196, all_blocks=True):
         x = pool[key][idx]
         it = torch.as_tensor(ci)
         return torch.gather(x, 1, it[..., None].expand(*it.shape, x.shape[-1]))
+
+    return ci_o, ci_m, g
+
+
+def coarse_forward(net, pool, idx, rng, nc=196, all_blocks=True):
+    B = len(idx)
+    ci_o, ci_m, g = coarse_sets(pool, idx, rng, nc)
 
     C = net.point_embed[0].in_features - 3
     fmap = torch.zeros(1, C, 7, 7)

@@ -13,13 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from coarse_probe import load
+from coarse_probe import coarse_sets, load
 from scipy.spatial import cKDTree
 
 from waldo.config import preset
 from waldo.model.factory import build_network
 from waldo.prior import RegistrationPrior, prior_features, registration_prior
-from waldo.sampling import farthest_point_sampling
 from waldo.train.loss import correspondence_labels, matching_loss
 from waldo.train.validation import _per_sample_metrics
 
@@ -46,13 +45,7 @@ def priors(name: str, n: int | None) -> Path:
 
 def forward(net, pool, pri, idx, rng, nc=196, all_blocks=True):
     B = len(idx)
-    ci_o = np.stack([farthest_point_sampling(pool["op"][i].numpy(), nc, rng) for i in idx])
-    ci_m = np.stack([farthest_point_sampling(pool["mp"][i].numpy(), nc, rng) for i in idx])
-
-    def g(key, ci):
-        x = pool[key][idx]
-        it = torch.as_tensor(ci)
-        return torch.gather(x, 1, it[..., None].expand(*it.shape, x.shape[-1]))
+    ci_o, ci_m, g = coarse_sets(pool, idx, rng, nc)
 
     fo, fm = [], []
     for b, i in enumerate(idx):
