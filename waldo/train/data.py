@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -245,10 +246,28 @@ class _FrameCache:
 _WORKER_WORLD: _FrameCache | None = None
 
 
+def _exit_with_parent(parent_pid: int, poll_s: float = 2.0) -> None:
+    """Exit this worker once the trainer is gone. A trainer stopped by SIGTERM or SIGKILL never
+    shuts its pool down, and the orphaned workers (~2 GB each) went on computing batches."""
+    import os
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent_pid:  # re-parented: the trainer died
+                os._exit(0)
+
+    threading.Thread(target=watch, name="exit-with-trainer", daemon=True).start()
+
+
 def _init_worker(world_factory: Callable[[], TrainingWorld], cache_size: int, threads: int) -> None:
     global _WORKER_WORLD
+    import os
+
     import torch
 
+    _exit_with_parent(os.getppid())
     torch.set_num_threads(threads)  # the trainer owns the other cores
     _WORKER_WORLD = _FrameCache(world_factory(), cache_size)
 
