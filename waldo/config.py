@@ -97,7 +97,7 @@ class MatcherConfig:
     # in for the pretrained foundation features the paper uses and this project cannot download.
     descriptor_radii: tuple[float, ...] = ()
     # The training-free registration prior (waldo.prior): FPFH-RANSAC model coordinates of every
-    # coarse point, embedded and added to the coarse stage's input (fifth+ session, issue 12).
+    # coarse point, embedded and added to the coarse stage's input (sixth session, issue 12).
     registration_prior: bool = False
 
 
@@ -130,8 +130,8 @@ class PipelineConfig:
     # Weighted SVD of the dense stage on the foreground points only ("foreground", SAM-6D) or on
     # every observed point weighted by its best assignment value ("soft"; see pose_from_assignment).
     svd_weights: Literal["foreground", "soft"] = "foreground"
-    # RANSAC runs of the registration prior (networks with matcher.registration_prior); the best
-    # by inlier fitness is kept. More runs: a more reliable prior, ~50 ms each on this CPU.
+    # RANSAC + ICP runs of the registration prior (networks with matcher.registration_prior); the
+    # best by ICP score is kept. More runs: a more reliable prior, ~60-80 ms each on this CPU.
     prior_runs: int = 3
 
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from waldo.config import WaldoConfig
 from waldo.descriptors import fpfh_descriptors, model_descriptors
@@ -316,14 +317,20 @@ def observation_prior(
 
 
 def coarse_prior_features(
-    prior: RegistrationPrior | None, obs_points: np.ndarray, model_points: np.ndarray, obs_coarse: np.ndarray, model_coarse: np.ndarray
+    prior: RegistrationPrior | None,
+    obs_points: np.ndarray,
+    model_points: np.ndarray,
+    obs_coarse: np.ndarray,
+    model_coarse: np.ndarray,
+    model_tree: cKDTree | None = None,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """(Nc, PRIOR_DIM) features of the coarse observed / model points, their closeness measured
-    against the whole observed / model cloud given (None without a prior)."""
+    against the whole observed / model cloud given (None without a prior). ``model_tree``: a
+    prebuilt ``cKDTree`` of ``model_points`` (inference keeps one per object)."""
     if prior is None:
         return None
     return (
-        prior_features(prior, obs_points[obs_coarse], "obs", model_points),
+        prior_features(prior, obs_points[obs_coarse], "obs", model_points if model_tree is None else model_tree),
         prior_features(prior, model_points[model_coarse], "model", obs_points),
     )
 
@@ -379,11 +386,6 @@ class TemplateFeatureCache:
     def __init__(self, capacity: int = 4096) -> None:
         self.capacity = capacity
         self._maps: OrderedDict[bytes, torch.Tensor] = OrderedDict()
-        self.hits = 0
-        self.misses = 0
-
-    def __len__(self) -> int:
-        return len(self._maps)
 
     def get(self, key: bytes) -> torch.Tensor | None:
         hit = self._maps.get(key)
@@ -403,8 +405,6 @@ def _cached_template_maps(
     keys = [hashlib.blake2b(np.ascontiguousarray(c).tobytes(), digest_size=16).digest() for c in crops]
     maps: list[torch.Tensor | None] = [cache.get(k) for k in keys]
     todo = [i for i, fm in enumerate(maps) if fm is None]
-    cache.hits += len(crops) - len(todo)
-    cache.misses += len(todo)
     if todo:
         with torch.no_grad():
             new = net.encode_images(images_to_tensor(crops[todo], device))
@@ -452,7 +452,8 @@ def forward_train(
     m = config.matcher
     B = len(samples)
     frozen = not any(p.requires_grad for p in net.backbone.parameters())
-    with torch.no_grad() if frozen else contextlib.nullcontext():
+    backbone_grad = torch.no_grad if frozen else contextlib.nullcontext
+    with backbone_grad():
         obs_maps = net.encode_images(images_to_tensor(np.stack([s.obs.crop for s in samples]), device))
     model_crops, offsets = [], []
     for s in samples:
@@ -462,7 +463,7 @@ def forward_train(
     if frozen and template_cache is not None:
         model_maps = _cached_template_maps(net, crops, template_cache, device)
     else:
-        with torch.no_grad() if frozen else contextlib.nullcontext():
+        with backbone_grad():
             model_maps = net.encode_images(images_to_tensor(crops, device))
     No = len(samples[0].obs.points)
     emb_o = net.point_features(

@@ -222,7 +222,7 @@ class WaldoEstimator:
         mdl_ci = prepared.coarse_idx
         pts_oc = torch.as_tensor(obs.points[obs_ci], device=dev)
         pts_mc = torch.as_tensor(mdl.points[mdl_ci], device=dev)
-        prior_feats = coarse_prior_features(prior, obs.points, mdl.points, obs_ci, mdl_ci)
+        prior_feats = coarse_prior_features(prior, obs.points, mdl.points, obs_ci, mdl_ci, prepared.tree)
         prior_o, prior_m = (None, None) if prior_feats is None else (torch.as_tensor(f, device=dev)[None] for f in prior_feats)
         t0 = time.perf_counter()
         coarse = self._logits(

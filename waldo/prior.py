@@ -191,13 +191,14 @@ def _fourier(x: np.ndarray) -> np.ndarray:
 
 
 def prior_features(
-    prior: RegistrationPrior, points: np.ndarray, side: str, other_points: np.ndarray
+    prior: RegistrationPrior, points: np.ndarray, side: str, other_points: np.ndarray | cKDTree
 ) -> np.ndarray:
     """(N, PRIOR_DIM) float32 features of ``points`` on ``side`` ("obs" or "model").
 
     obs: points in the normalised observation frame, described by R^T (p - t) and their
     distance to ``other_points`` (the model cloud, model frame); model: points in the model frame,
     described by themselves and the distance of R m + t to ``other_points`` (the observed cloud).
+    ``other_points`` may be a prebuilt ``cKDTree`` of that cloud.
     Closeness is exp(-(d / 0.15)^2). Without a prior every feature is 0, the flag too.
     """
     pts = np.asarray(points, dtype=np.float64)
@@ -205,13 +206,13 @@ def prior_features(
     if not prior.found:
         return np.zeros((n, PRIOR_DIM), dtype=np.float32)
     if side == "obs":
-        coords = (pts - prior.t) @ prior.R  # rows of R^T (p - t)
-        d, _ = cKDTree(np.asarray(other_points, dtype=np.float64)).query(coords, k=1)
+        coords = query = (pts - prior.t) @ prior.R  # rows of R^T (p - t)
     elif side == "model":
-        coords = pts
-        d, _ = cKDTree(np.asarray(other_points, dtype=np.float64)).query(pts @ prior.R.T + prior.t, k=1)
+        coords, query = pts, pts @ prior.R.T + prior.t
     else:
         raise ValueError(f"prior_features: side={side!r}; expected 'obs' or 'model'")
+    tree = other_points if isinstance(other_points, cKDTree) else cKDTree(np.asarray(other_points, dtype=np.float64))
+    d, _ = tree.query(query, k=1)
     close = np.exp(-((d / INLIER_DISTANCE) ** 2))
     out = np.concatenate([_fourier(coords), close[:, None], np.ones((n, 1))], axis=1)
     return out.astype(np.float32)

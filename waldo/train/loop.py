@@ -600,7 +600,8 @@ def _fork(parent: Path, ckpt_path: Path, cfg_dict: dict[str, Any], waldo_cfg: Wa
     parent_waldo = config_from_dict(state["waldo_config"])
     mismatch = architecture_mismatch(parent_waldo, waldo_cfg)
     grafted: list[str] = []
-    if mismatch == ["matcher.registration_prior: False vs True"]:
+    adds_prior = not parent_waldo.matcher.registration_prior and waldo_cfg.matcher.registration_prior
+    if adds_prior and not architecture_mismatch(parent_waldo.replace(**{"matcher.registration_prior": True}), waldo_cfg):
         state, grafted = _graft_prior(state, parent_waldo, waldo_cfg)
         mismatch = []
     if mismatch:
