@@ -31,6 +31,7 @@ _ARCH_FIELDS = {
     "matcher": (
         "width", "heads", "ffn_mult", "geo_embed_dim", "coarse_blocks", "dense_blocks", "dense_width", "dense_heads", "sa_radii",
         "token_layout", "descriptor_radii", "registration_prior",
+        "prior_kernel",
     ),
 }
 

@@ -99,6 +99,10 @@ class MatcherConfig:
     # The training-free registration prior (waldo.prior): FPFH-RANSAC model coordinates of every
     # coarse point, embedded and added to the coarse stage's input (sixth session, issue 12).
     registration_prior: bool = False
+    # The prior's kernel added to every coarse block's assignment logits (waldo.model.network,
+    # seventh session): a learnt-gain Gaussian of the distance between an observed point mapped
+    # by the prior's pose and a model point. Requires registration_prior.
+    prior_kernel: bool = False
 
 
 @dataclass(frozen=True)
@@ -160,12 +164,13 @@ class WaldoConfig:
         return config_from_dict(d)
 
 
-# The sixth session's recipe for both presets (issue 12, waldo/train/README.md "Sixth session"): the
+# The recipe of both presets (issue 12, waldo/train/README.md "Sixth session", "Seventh session"): the
 # shipped networks' architecture (224 px image path, no FPFH point descriptors) plus the training-free
-# registration prior (waldo.prior) on the coarse stage's input, grafted onto the shipped weights.
-# The fourth session's recipe (112 px + FPFH descriptors, waldo/train/fourth_session/) still loads:
-# weights keep their architecture.
-_ARCH = MatcherConfig(registration_prior=True)
+# registration prior (waldo.prior) on the coarse stage's input and, seventh session, its kernel on
+# the coarse assignment, each grafted onto the shipped weights. Older recipes (the fourth session's
+# 112 px + FPFH descriptors, the sixth's prior without the kernel) still load: weights keep their
+# architecture.
+_ARCH = MatcherConfig(registration_prior=True, prior_kernel=True)
 
 
 def _waldo() -> WaldoConfig:
@@ -255,6 +260,8 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError("pipeline.hypotheses and pipeline.refine_steps must be >= 1")
     if m.width % m.heads or m.dense_width % m.dense_heads:
         raise WaldoError("matcher.width / dense_width must be divisible by matcher.heads / dense_heads")
+    if m.prior_kernel and not m.registration_prior:
+        raise WaldoError("matcher.prior_kernel needs matcher.registration_prior (the kernel reads the prior's pose); switch both off together")
     if p.prior_runs < 1:
         raise WaldoError(f"pipeline.prior_runs={p.prior_runs} must be >= 1")
     if len(m.sa_radii) != len(m.sa_samples):

@@ -23,22 +23,22 @@ points array's identity), and inference and training index that one array.
 from __future__ import annotations
 
 import contextlib
-from collections import OrderedDict
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
 from waldo.errors import ObservationError
+from waldo.identity_cache import IdentityCache
 from waldo.types import ObjectModel
 
-__all__ = ["FPFH_BINS", "descriptor_dim", "fpfh_descriptors", "model_descriptors", "open3d_threads"]
+__all__ = ["FPFH_BINS", "descriptor_dim", "fpfh_descriptors", "model_descriptors", "open3d_threads", "voxel_fpfh"]
 
 FPFH_BINS = 33
 #: Voxel size of the cloud the histograms are computed on (normalised units: 1 = object radius).
 VOXEL = 0.06
 
-_MODEL_CACHE: OrderedDict[int, tuple[np.ndarray, tuple[float, ...], np.ndarray]] = OrderedDict()
-_MODEL_CACHE_SIZE = 128
+_MODEL_CACHE: IdentityCache[np.ndarray] = IdentityCache(128)
 
 
 @contextlib.contextmanager
@@ -72,8 +72,6 @@ def fpfh_descriptors(
     same sampling density on the observed and the model side) and each point takes the
     descriptor of its nearest voxel point. Open3D runs single-threaded (``open3d_threads``).
     """
-    import open3d as o3d  # heavy import, only where descriptors are used
-
     pts = np.asarray(points, dtype=np.float64)
     nrm = np.asarray(normals, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape:
@@ -84,9 +82,26 @@ def fpfh_descriptors(
         raise ObservationError("fpfh_descriptors got non-finite points or normals; filter NaN depth before describing")
     from scipy.spatial import cKDTree
 
+    cloud, hist = voxel_fpfh(pts, nrm, radii, voxel)
+    desc = hist.astype(np.float32)
+    if voxel > 0:
+        _, nearest = cKDTree(np.asarray(cloud.points)).query(pts, k=1)
+        desc = desc[nearest]
+    return desc
+
+
+def voxel_fpfh(
+    points: np.ndarray, normals: np.ndarray, radii: tuple[float, ...], voxel: float = VOXEL
+) -> tuple[Any, np.ndarray]:
+    """The ``voxel``-grid downsampling of a cloud (an Open3D ``PointCloud`` with unit normals;
+    the cloud itself for ``voxel`` 0) and its Hellinger-mapped FPFH histograms, (M, 33 * len(radii))
+    float64, one row per grid point: what ``fpfh_descriptors`` spreads to every point and what the
+    registration prior (``waldo.prior``) matches. Open3D runs single-threaded."""
+    import open3d as o3d  # heavy import, only where descriptors are used
+
     cloud = o3d.geometry.PointCloud()
-    cloud.points = o3d.utility.Vector3dVector(pts)
-    cloud.normals = o3d.utility.Vector3dVector(nrm)
+    cloud.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
+    cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
     if voxel > 0:
         cloud = cloud.voxel_down_sample(float(voxel))
         cloud.normalize_normals()
@@ -95,23 +110,14 @@ def fpfh_descriptors(
         for r in radii:
             f = o3d.pipelines.registration.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamRadius(radius=float(r)))
             # (N, 33): Open3D's three 11-bin angle histograms, each summing to 200 (own + neighbours' SPFH)
-            feats.append(np.asarray(f.data, dtype=np.float32).T)
-    desc = np.sqrt(np.clip(np.concatenate(feats, axis=1), 0.0, None) / 100.0).astype(np.float32)
-    if voxel > 0:
-        _, nearest = cKDTree(np.asarray(cloud.points)).query(pts, k=1)
-        desc = desc[nearest]
-    return desc
+            feats.append(np.asarray(f.data, dtype=np.float64).T)
+    return cloud, np.sqrt(np.clip(np.concatenate(feats, axis=1), 0.0, None) / 100.0)
 
 
 def model_descriptors(model: ObjectModel, radii: tuple[float, ...]) -> np.ndarray:
     """(N, D) descriptors of every point of ``model.points_mm`` (normalised by its radius), cached."""
-    key = id(model.points_mm)
-    hit = _MODEL_CACHE.get(key)
-    if hit is not None and hit[0] is model.points_mm and hit[1] == tuple(radii):
-        _MODEL_CACHE.move_to_end(key)
-        return hit[2]
-    desc = fpfh_descriptors(model.points_mm / model.radius_mm, model.normals, tuple(radii))
-    _MODEL_CACHE[key] = (model.points_mm, tuple(radii), desc)  # the array is held: its id stays unique
-    while len(_MODEL_CACHE) > _MODEL_CACHE_SIZE:
-        _MODEL_CACHE.popitem(last=False)
-    return desc
+    # the array is held by the cache: its id stays unique while the entry lives
+    return _MODEL_CACHE.get(
+        model.points_mm, lambda: fpfh_descriptors(model.points_mm / model.radius_mm, model.normals, tuple(radii)),
+        tag=tuple(radii),
+    )

@@ -63,6 +63,7 @@ __all__ = [
     "forward_train",
     "TemplateFeatureCache",
     "observation_prior",
+    "prior_pose_tensors",
     "coarse_prior_features",
 ]
 
@@ -335,6 +336,17 @@ def coarse_prior_features(
     )
 
 
+def prior_pose_tensors(
+    priors: list[RegistrationPrior | None], device: torch.device | str = "cpu"
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The priors' poses as the network's ``prior_pose``: R (B, 3, 3), t (B, 3), found (B,)
+    float32 (a missing or failed prior: identity, zero and found 0, so its kernel adds nothing)."""
+    R = np.stack([np.eye(3) if p is None else np.asarray(p.R) for p in priors]).astype(np.float32)
+    t = np.stack([np.zeros(3) if p is None else np.asarray(p.t) for p in priors]).astype(np.float32)
+    found = np.asarray([0.0 if p is None or not p.found else 1.0 for p in priors], dtype=np.float32)
+    return _t(R, device), _t(t, device), _t(found, device)
+
+
 @dataclass(frozen=True)
 class TrainingSample:
     """One training instance: clouds plus the ground-truth pose in normalised units
@@ -499,6 +511,7 @@ def forward_train(
     coarse = net.coarse_logits(
         gather(emb_o, ci_o), gather(P_o, ci_o), gather(N_o, ci_o), gather(emb_m, ci_m), gather(P_m, ci_m), gather(N_m, ci_m),
         prior_o=prior_o, prior_m=prior_m,
+        prior_pose=prior_pose_tensors([s.prior for s in samples], device) if m.prior_kernel else None,
     )
     if not with_dense:
         empty = np.zeros((B, 0), dtype=np.int64)

@@ -39,6 +39,7 @@ from waldo.matching import (
     model_cloud,
     observation_prior,
     observed_cloud,
+    prior_pose_tensors,
     select_dense,
     visibility_from_coarse,
 )
@@ -231,6 +232,7 @@ class WaldoEstimator:
                 emb_o[:, obs_ci], pts_oc[None], torch.as_tensor(obs.normals[obs_ci], device=dev)[None],
                 prepared.emb[:, mdl_ci], pts_mc[None], torch.as_tensor(mdl.normals[mdl_ci], device=dev)[None],
                 all_blocks=False, geo_m=prepared.coarse_geo, prior_o=prior_o, prior_m=prior_m,
+                prior_pose=prior_pose_tensors([prior], dev) if cfg.matcher.prior_kernel else None,
             ),
             pts_oc[None], pts_mc[None], obs,
         )[0]

@@ -30,14 +30,14 @@ thread, so the same input gives the same prior.
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from waldo.descriptors import FPFH_BINS, VOXEL, open3d_threads
+from waldo.descriptors import open3d_threads, voxel_fpfh
 from waldo.errors import ObservationError
+from waldo.identity_cache import IdentityCache
 from waldo.types import ObjectModel
 
 __all__ = ["PRIOR_DIM", "RegistrationPrior", "model_reference", "registration_prior", "prior_features"]
@@ -58,9 +58,9 @@ RANSAC_ITERATIONS = 50_000
 RANSAC_CONFIDENCE = 0.999
 MIN_VOXELS = 6
 
-_MODEL_CACHE: OrderedDict[int, tuple[np.ndarray, object, object]] = OrderedDict()
-_MODEL_CACHE_SIZE = 64
-_REFERENCE_CACHE: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+#: per object: the model side's voxel grid and features, and its normalised reference cloud
+_MODEL_CACHE: IdentityCache[tuple[object, object]] = IdentityCache(64)
+_REFERENCE_CACHE: IdentityCache[tuple[np.ndarray, np.ndarray]] = IdentityCache(64)
 
 
 @dataclass(frozen=True)
@@ -83,49 +83,25 @@ def model_reference(model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
     registration target, the same array for an object every time it is asked (cached), so
     training (whose model clouds hold only some views) and inference register against the same
     cloud and the model side's features are computed once."""
-    key = id(model.points_mm)
-    hit = _REFERENCE_CACHE.get(key)
-    if hit is not None and hit[0] is model.points_mm:
-        _REFERENCE_CACHE.move_to_end(key)
-        return hit[1], hit[2]
-    pts = (np.asarray(model.points_mm, dtype=np.float64) / model.radius_mm).astype(np.float32)
-    nrm = np.asarray(model.normals, dtype=np.float32)
-    _REFERENCE_CACHE[key] = (model.points_mm, pts, nrm)
-    while len(_REFERENCE_CACHE) > _MODEL_CACHE_SIZE:
-        _REFERENCE_CACHE.popitem(last=False)
-    return pts, nrm
+    def compute() -> tuple[np.ndarray, np.ndarray]:
+        pts = (np.asarray(model.points_mm, dtype=np.float64) / model.radius_mm).astype(np.float32)
+        return pts, np.asarray(model.normals, dtype=np.float32)
+
+    return _REFERENCE_CACHE.get(model.points_mm, compute)
 
 
-def _voxel_fpfh(points: np.ndarray, normals: np.ndarray) -> tuple[object, object]:
+def _fpfh_cloud(points: np.ndarray, normals: np.ndarray) -> tuple[object, object]:
+    """The voxel grid of a cloud and its FPFH histograms as an Open3D ``Feature`` (dims x points)."""
     import open3d as o3d
 
-    reg = o3d.pipelines.registration
-    cloud = o3d.geometry.PointCloud()
-    cloud.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
-    cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
-    cloud = cloud.voxel_down_sample(VOXEL)
-    cloud.normalize_normals()
-    feats = [
-        np.asarray(reg.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamRadius(radius=r)).data) for r in RADII
-    ]
-    feature = reg.Feature()
-    # Hellinger mapping (as waldo.descriptors): histogram distances become Euclidean ones
-    feature.data = np.sqrt(np.clip(np.concatenate(feats, axis=0), 0.0, None) / 100.0)
-    assert feature.data.shape[0] == FPFH_BINS * len(RADII)
+    cloud, hist = voxel_fpfh(points, normals, RADII)
+    feature = o3d.pipelines.registration.Feature()
+    feature.data = hist.T
     return cloud, feature
 
 
 def _model_side(model_points: np.ndarray, model_normals: np.ndarray) -> tuple[object, object]:
-    key = id(model_points)
-    hit = _MODEL_CACHE.get(key)
-    if hit is not None and hit[0] is model_points:
-        _MODEL_CACHE.move_to_end(key)
-        return hit[1], hit[2]
-    cloud, feature = _voxel_fpfh(model_points, model_normals)
-    _MODEL_CACHE[key] = (model_points, cloud, feature)  # the array is held: its id stays unique
-    while len(_MODEL_CACHE) > _MODEL_CACHE_SIZE:
-        _MODEL_CACHE.popitem(last=False)
-    return cloud, feature
+    return _MODEL_CACHE.get(model_points, lambda: _fpfh_cloud(model_points, model_normals))
 
 
 def registration_prior(
@@ -154,7 +130,7 @@ def registration_prior(
     none = RegistrationPrior(R=np.eye(3), t=np.zeros(3), fitness=0.0, found=False)
     reg = o3d.pipelines.registration
     with open3d_threads(1):  # Open3D's threaded RANSAC is not reproducible
-        obs_cloud, obs_feat = _voxel_fpfh(obs_points, obs_normals)
+        obs_cloud, obs_feat = _fpfh_cloud(obs_points, obs_normals)
         mdl_cloud, mdl_feat = _model_side(model_points, model_normals)
         if len(obs_cloud.points) < MIN_VOXELS or len(mdl_cloud.points) < MIN_VOXELS:
             return none

@@ -52,7 +52,8 @@ def test_weights_keep_their_architecture_under_a_preset(tmp_path):
     from waldo.pipeline import WaldoEstimator
 
     old = preset("waldo").replace(
-        **{"backbone.image_size": 112, "matcher.descriptor_radii": (0.2, 0.4), "matcher.registration_prior": False}
+        **{"backbone.image_size": 112, "matcher.descriptor_radii": (0.2, 0.4), "matcher.registration_prior": False,
+           "matcher.prior_kernel": False}
     )
     assert old.backbone.image_size != preset("waldo").backbone.image_size
     path = save_checkpoint(tmp_path / "old.pt", build_network(old, seed=0), old)

@@ -66,3 +66,46 @@ def test_every_block_returns_logits_with_token_row_and_column():
         geo = net.dense_geometry(torch.gather(ptsd, 1, sparse[..., None].expand(B, 16, 3)), nrmd[:, :16])
         dense = net.dense_logits(embd, ptsd, nrmd, groups, embd, ptsd, nrmd, groups, sparse, sparse, geo, geo)
         assert len(dense) == cfg.matcher.dense_blocks and dense[-1].shape == (B, Nd + 1, Nd + 1)
+
+
+def test_prior_kernel_adds_gain_over_temperature_times_closeness_under_the_prior_pose():
+    """The prior kernel: pair (i, j) gains gain / tau * exp(-|R^T (p_i - t) - m_j|^2 / 2 sigma^2)
+    logit, nothing in the token row / column or without a prior, and its gain learns."""
+    cfg = preset("waldo").replace(**{"matcher.prior_kernel": True})
+    plain = build_network(cfg.replace(**{"matcher.prior_kernel": False}), seed=1).eval()
+    net = build_network(cfg, seed=1).eval()
+    net.load_state_dict(plain.state_dict(), strict=False)
+    B, Nc = 2, 12
+    rng = np.random.default_rng(0)
+    pts_m = torch.tensor(rng.uniform(-1, 1, size=(B, Nc, 3)), dtype=torch.float32)
+    R = torch.tensor(np.stack([random_rotation(rng) for _ in range(B)]), dtype=torch.float32)
+    t = torch.tensor(rng.normal(size=(B, 3)), dtype=torch.float32)
+    pts_o = pts_m.flip(1) @ R.transpose(1, 2) + t[:, None]  # observed i is model point Nc-1-i under (R, t)
+    nrm = torch.nn.functional.normalize(torch.randn(B, Nc, 3), dim=-1)
+    emb = torch.randn(B, Nc, cfg.matcher.width)
+    prior = torch.randn(B, Nc, net.prior_dim)
+    found = torch.tensor([1.0, 0.0])
+    args = (emb, pts_o, nrm, emb, pts_m, nrm)
+    with torch.no_grad():
+        base = plain.coarse_logits(*args, prior_o=prior, prior_m=prior)
+        with_kernel = net.coarse_logits(*args, prior_o=prior, prior_m=prior, prior_pose=(R, t, found))
+    gain, tau = net.prior_gain.detach(), cfg.matcher.temperature
+    for b in range(cfg.matcher.coarse_blocks):
+        delta = with_kernel[b] - base[b]
+        assert torch.all(delta[:, 0] == 0) and torch.all(delta[:, :, 0] == 0)  # tokens untouched
+        assert torch.all(delta[1] == 0)  # no prior found: nothing added
+        diag = delta[0, 1:, 1:].flip(1).diagonal()  # the pairs the pose maps onto each other
+        torch.testing.assert_close(diag, torch.full((Nc,), float(gain[b]) / tau), atol=1e-4, rtol=1e-4)
+        assert (delta[0, 1:, 1:] <= float(gain[b]) / tau + 1e-4).all()
+    # the gain and the width get gradients (they are learnt)
+    out = net.coarse_logits(*args, prior_o=prior, prior_m=prior, prior_pose=(R, t, found))
+    sum(o[0, 1:, 1:].flip(1).diagonal().sum() for o in out).backward()
+    assert net.prior_gain.grad is not None and (net.prior_gain.grad > 0).all()
+    assert net.prior_log_sigma.grad is not None
+    with torch.no_grad():
+        try:
+            net.coarse_logits(*args, prior_o=prior, prior_m=prior)
+        except ValueError as exc:
+            assert "prior_pose" in str(exc)
+        else:
+            raise AssertionError("a kernel network without prior_pose must refuse")

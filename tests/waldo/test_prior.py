@@ -77,7 +77,7 @@ def test_bad_clouds_are_refused_and_tiny_ones_give_no_prior():
 def test_network_reads_the_prior_and_starts_as_without_it(sample):
     """The prior's embedding starts at zero (a graft onto trained weights changes nothing until it
     learns), gets gradient from the loss, and a network with a prior refuses to run without one."""
-    cfg = with_tiny_backbone(preset("waldo"))
+    cfg = with_tiny_backbone(preset("waldo")).replace(**{"matcher.prior_kernel": False})  # the kernel: test_model.py
     net = build_network(cfg, seed=0)
     assert net.prior_embed is not None
     out = forward_train(net, [sample], sample.R_gt[None], sample.t_gt[None], cfg, np.random.default_rng(0))

@@ -145,7 +145,10 @@ def test_fork_from_network_only_weights_continues_the_step_count(world_factory, 
     train(world_factory, fork, _cfg(5), tiny_config(), progress=False, init_from=weights)
     state = _state(fork / "checkpoint.pt")
     assert state["step"] == 5 and state["optimizer"] is not None
-    assert read_curves(fork / "curves.csv")["step"].tolist() == [3, 4]
+    # the parent's curves (its curves.csv beside final.pt) come along: the history is whole
+    curves = read_curves(fork / "curves.csv")
+    assert curves["step"].tolist() == [0, 1, 2, 3, 4]
+    assert np.array_equal(curves["loss"][:3], read_curves(full_run[0] / "curves.csv")["loss"])
     record = json.loads((fork / "run.json").read_text())
     assert record["forked_from"]["step"] == 3 and record["forked_from"]["optimizer_state"] is False
     assert record["steps"] == 5
@@ -157,16 +160,37 @@ def test_fork_grafts_the_registration_prior_onto_weights_without_one(world_facto
     from waldo.checkpoint import save_checkpoint
     from waldo.model.factory import build_network
 
-    old = tiny_config().replace(**{"matcher.registration_prior": False})
+    old = tiny_config().replace(**{"matcher.registration_prior": False, "matcher.prior_kernel": False})
     parent_net = build_network(old, seed=9)
     parent = save_checkpoint(tmp_path / "old.pt", parent_net, old, {"steps": 2})
     fork = tmp_path / "grafted"
     train(world_factory, fork, _cfg(3), tiny_config(), progress=False, init_from=parent)
     record = json.loads((fork / "run.json").read_text())
     assert record["forked_from"]["step"] == 2 and record["steps"] == 3
-    assert record["forked_from"]["grafted"] and all(k.startswith("prior_embed.") for k in record["forked_from"]["grafted"])
+    grafted = record["forked_from"]["grafted"]
+    assert {k.split(".")[0] for k in grafted} == {"prior_embed", "prior_gain", "prior_log_sigma"}
     net, cfg, _ = load_checkpoint(fork / "final.pt")
-    assert cfg.matcher.registration_prior and net.prior_embed is not None
+    assert cfg.matcher.registration_prior and cfg.matcher.prior_kernel and net.prior_embed is not None
+
+
+def test_fork_grafts_the_prior_kernel_onto_weights_with_the_prior_embedding_only(world_factory, tmp_path):
+    """The seventh session's graft: a network that reads the prior but has no kernel keeps every
+    parameter (its prior embedding included); only the kernel's gain and width are new."""
+    from waldo.checkpoint import save_checkpoint
+    from waldo.model.factory import build_network
+
+    old = tiny_config().replace(**{"matcher.prior_kernel": False})
+    parent_net = build_network(old, seed=9)
+    parent = save_checkpoint(tmp_path / "old.pt", parent_net, old, {"steps": 2})
+    fork = tmp_path / "kernel"
+    train(world_factory, fork, _cfg(3, stages="coarse", freeze_backbone=True), tiny_config(), progress=False, init_from=parent)
+    assert sorted(json.loads((fork / "run.json").read_text())["forked_from"]["grafted"]) == ["prior_gain", "prior_log_sigma"]
+    net, cfg, _ = load_checkpoint(fork / "final.pt")
+    assert cfg.matcher.prior_kernel
+    # the kernel's gain learnt in the coarse phase; the parent's own parameters came along
+    assert not torch.allclose(net.prior_gain, torch.full_like(net.prior_gain, 0.5))
+    a = parent_net.state_dict()
+    assert torch.equal(net.state_dict()["dense.in_norm.weight"], a["dense.in_norm.weight"])
 
 
 def test_coarse_phase_with_a_frozen_backbone_changes_only_the_coarse_path(world_factory, full_run, tmp_path):
@@ -182,6 +206,7 @@ def test_coarse_phase_with_a_frozen_backbone_changes_only_the_coarse_path(world_
     frozen = [k for k in a if k.startswith(("backbone.", "point_embed.", "dense_in.", "dense_geo.", "position.", "dense."))]
     assert frozen and all(torch.equal(a[k], b[k]) for k in frozen)
     assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("coarse."))
-    assert np.isnan(read_curves(fork / "curves.csv")["loss_dense"]).all()
+    curves = read_curves(fork / "curves.csv")  # the parent's rows (steps 0-2) come first
+    assert np.isnan(curves["loss_dense"][curves["step"] >= 3]).all() and np.isfinite(curves["loss_dense"][:3]).all()
     with pytest.raises(ConfigError, match="stages"):
         TrainConfig(stages="dense")

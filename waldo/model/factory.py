@@ -58,6 +58,7 @@ def build_network(config: WaldoConfig, seed: int = 0) -> WaldoNet:
             image_size=config.backbone.image_size,
             descriptor_dim=descriptor_dim(tuple(m.descriptor_radii)),
             prior_dim=PRIOR_DIM if m.registration_prior else 0,
+            prior_kernel=m.prior_kernel,
         )
     return net
 

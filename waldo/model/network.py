@@ -7,14 +7,27 @@ training. Leaf modules take explicit sizes; ``waldo.model.factory`` builds this 
 
 from __future__ import annotations
 
+import math
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from waldo.model.backbone import ViTBackbone, sample_feature_map
 from waldo.model.coarse import CoarseMatcher, GeometricStructureEmbedding
 from waldo.model.dense import DenseMatcher, SetAbstractionEncoding
 
-__all__ = ["WaldoNet"]
+__all__ = ["PRIOR_GAIN_INIT", "PRIOR_SIGMA_INIT", "PriorPose", "WaldoNet"]
+
+#: Initial gain of the prior kernel (in units of 1 / temperature, so 1.0 adds up to one cosine's
+#: worth of logit) and its initial width (normalised units: 0.1 radius, half the correspondence
+#: tolerance). Chosen on the seen validation set (waldo/train/README.md, seventh session).
+PRIOR_GAIN_INIT = 0.5
+PRIOR_SIGMA_INIT = 0.1
+
+#: The registration prior's pose per sample: R (B, 3, 3), t (B, 3) with p_obs = R p_model + t in
+#: normalised units, and found (B,) 1.0 where a prior exists (0.0: the kernel adds nothing).
+PriorPose = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 class WaldoNet(nn.Module):
@@ -41,6 +54,7 @@ class WaldoNet(nn.Module):
         image_size: int,
         descriptor_dim: int = 0,
         prior_dim: int = 0,
+        prior_kernel: bool = False,
     ) -> None:
         super().__init__()
         self.image_size = image_size
@@ -62,6 +76,14 @@ class WaldoNet(nn.Module):
         if self.prior_embed is not None:
             nn.init.zeros_(self.prior_embed[2].weight)
             nn.init.zeros_(self.prior_embed[2].bias)
+        # the prior's kernel on the coarse assignment: observed point i and model point j gain
+        # gain_b / tau * exp(-|R^T (p_i - t) - m_j|^2 / 2 sigma^2) logit in block b, so "the prior
+        # puts them at the same place" is a similarity from step 0 (learnt: per-block gains, sigma)
+        self.prior_kernel = prior_kernel
+        if prior_kernel:
+            self.prior_gain = nn.Parameter(torch.full((coarse_blocks,), PRIOR_GAIN_INIT))
+            self.prior_log_sigma = nn.Parameter(torch.tensor(math.log(PRIOR_SIGMA_INIT)))
+        self.temperature = temperature
         self.coarse_in = nn.Linear(width, width)
         self.dense_in = nn.Linear(width, dense_width)
         self.coarse_geo = GeometricStructureEmbedding(embed_dim, sigma_d, sigma_a_deg, angle_k)
@@ -105,12 +127,14 @@ class WaldoNet(nn.Module):
         geo_m: torch.Tensor | None = None,
         prior_o: torch.Tensor | None = None,
         prior_m: torch.Tensor | None = None,
+        prior_pose: PriorPose | None = None,
     ) -> list[torch.Tensor]:
         """Coarse assignment logits per block, (B, 1+No, 1+Nm), from embeddings and geometry.
 
         ``geo_m``: the model side's ``coarse_geometry`` when cached (it is fixed per object).
         ``prior_o`` / ``prior_m``: (B, N, prior_dim) registration-prior features of the coarse
         points (``waldo.prior.prior_features``), required by a network built with a prior.
+        ``prior_pose``: the prior's pose, required by a network built with the prior kernel.
         """
         geo_o = self.coarse_geo(pts_o, nrm_o)
         if geo_m is None:
@@ -123,7 +147,24 @@ class WaldoNet(nn.Module):
                                      f"{None if f is None else tuple(f.shape)}")
             x_o = x_o + self.prior_embed(prior_o.to(x_o.dtype))
             x_m = x_m + self.prior_embed(prior_m.to(x_m.dtype))
-        return self.coarse(x_o, x_m, geo_o, geo_m, all_blocks=all_blocks)
+        logits = self.coarse(x_o, x_m, geo_o, geo_m, all_blocks=all_blocks)
+        if not self.prior_kernel:
+            return logits
+        if prior_pose is None:
+            raise ValueError("this network adds the registration prior's kernel to its coarse logits; pass prior_pose")
+        kernel = self.prior_kernel_matrix(pts_o, pts_m, prior_pose)
+        gains = self.prior_gain if all_blocks else self.prior_gain[-1:]
+        return [lg + (g / self.temperature) * kernel for g, lg in zip(gains, logits, strict=True)]
+
+    def prior_kernel_matrix(self, pts_o: torch.Tensor, pts_m: torch.Tensor, prior_pose: PriorPose) -> torch.Tensor:
+        """(B, 1+No, 1+Nm) Gaussian closeness of every (observed, model) coarse pair under the
+        prior's pose, zero in the token row and column and for samples without a prior."""
+        R, t, found = prior_pose
+        q = (pts_o - t[:, None].to(pts_o.dtype)) @ R.to(pts_o.dtype)  # rows R^T (p - t): model frame
+        d2 = torch.cdist(q, pts_m).square()
+        sigma = self.prior_log_sigma.exp()
+        k = torch.exp(-d2 / (2.0 * sigma * sigma)) * found.to(pts_o.dtype)[:, None, None]
+        return F.pad(k, (1, 0, 1, 0))
 
     def coarse_geometry(self, pts: torch.Tensor, nrm: torch.Tensor) -> torch.Tensor:
         """Geometric structure embedding (B, N, N, E) of a coarse set."""

@@ -150,7 +150,10 @@ class TrainResult:
 #: what ``stages="coarse"`` trains: the coarse matcher and its inputs of its own. The point
 #: embedding also feeds the dense stage, so it stays frozen with it (training it on the coarse loss
 #: alone moved the dense stage's inputs: unseen dense corr 0.59 -> 0.56 in 100 steps).
-COARSE_MODULES = ("prior_embed.", "coarse_in.", "coarse_geo.", "coarse.")
+COARSE_MODULES = ("prior_embed.", "prior_gain", "prior_log_sigma", "coarse_in.", "coarse_geo.", "coarse.")
+#: the registration prior's parameters: its embedding and its kernel's gains and width (new in a
+#: graft, so they learn at ``prior_lr_mult``; the kernel's two scalars without weight decay)
+PRIOR_MODULES = ("prior_embed.", "prior_gain", "prior_log_sigma")
 
 
 def _optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
@@ -165,10 +168,13 @@ def _optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
                 p.requires_grad_(False)
     trainable = [(n, p) for n, p in net.named_parameters() if p.requires_grad]
     prior = [p for n, p in trainable if n.startswith("prior_embed.")]
-    rest = [p for n, p in trainable if not n.startswith("prior_embed.")]
+    kernel = [p for n, p in trainable if n.startswith(PRIOR_MODULES[1:])]
+    rest = [p for n, p in trainable if not n.startswith(PRIOR_MODULES)]
     groups: list[dict[str, Any]] = [{"params": rest, "lr_mult": 1.0}]
     if prior:
         groups.append({"params": prior, "lr_mult": cfg.prior_lr_mult})
+    if kernel:
+        groups.append({"params": kernel, "lr_mult": cfg.prior_lr_mult, "weight_decay": 0.0})
     return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
 
@@ -600,8 +606,8 @@ def _fork(parent: Path, ckpt_path: Path, cfg_dict: dict[str, Any], waldo_cfg: Wa
     parent_waldo = config_from_dict(state["waldo_config"])
     mismatch = architecture_mismatch(parent_waldo, waldo_cfg)
     grafted: list[str] = []
-    adds_prior = not parent_waldo.matcher.registration_prior and waldo_cfg.matcher.registration_prior
-    if adds_prior and not architecture_mismatch(parent_waldo.replace(**{"matcher.registration_prior": True}), waldo_cfg):
+    added = {k: True for k in PRIOR_FIELDS if getattr(waldo_cfg.matcher, k) and not getattr(parent_waldo.matcher, k)}
+    if added and not architecture_mismatch(parent_waldo.replace(**{f"matcher.{k}": True for k in added}), waldo_cfg):
         state, grafted = _graft_prior(state, parent_waldo, waldo_cfg)
         mismatch = []
     if mismatch:
@@ -626,18 +632,24 @@ def _fork(parent: Path, ckpt_path: Path, cfg_dict: dict[str, Any], waldo_cfg: Wa
     return info
 
 
+#: matcher fields a fork may switch on over its parent (``_graft_prior``)
+PRIOR_FIELDS = ("registration_prior", "prior_kernel")
+
+
 def _graft_prior(state: dict[str, Any], parent_waldo: WaldoConfig, waldo_cfg: WaldoConfig) -> tuple[dict[str, Any], list[str]]:
-    """A parent without the registration prior, grafted onto this run's network that reads one:
-    every parent parameter is kept, the prior's embedding is new (its last layer starts at zero,
-    so the grafted network computes what the parent did), and the optimiser starts afresh. The
-    run continues with the parent's estimator config plus the prior (and this run's prior_runs)."""
+    """A parent without (part of) the registration prior, grafted onto this run's network that
+    reads it: every parent parameter is kept and the prior's new parameters start at their
+    initialisation (the embedding's last layer at zero, so it adds nothing yet; the kernel at
+    ``PRIOR_GAIN_INIT`` / ``PRIOR_SIGMA_INIT``), and the optimiser starts afresh. The run continues
+    with the parent's estimator config plus the prior's fields (and this run's prior_runs)."""
     d = config_to_dict(parent_waldo)
-    d["matcher"]["registration_prior"] = True
+    for k in PRIOR_FIELDS:
+        d["matcher"][k] = bool(d["matcher"].get(k, False) or getattr(waldo_cfg.matcher, k))
     d["pipeline"]["prior_runs"] = waldo_cfg.pipeline.prior_runs
     child_cfg = config_from_dict(d)
     net = build_network(child_cfg, seed=0)
     missing, unexpected = net.load_state_dict(state["model"], strict=False)
-    if unexpected or any(not k.startswith("prior_embed.") for k in missing):
+    if unexpected or any(not k.startswith(PRIOR_MODULES) for k in missing):
         raise ConfigError(f"cannot graft the registration prior: missing {missing[:5]}, unexpected {unexpected[:5]}")
     state = dict(state, model=net.state_dict(), optimizer=None, waldo_config=d)
     return state, sorted(missing)
@@ -670,9 +682,30 @@ def _parent_state(parent: Path, cfg_dict: dict[str, Any]) -> dict[str, Any]:
         "torch_rng": torch.get_rng_state(),
         "train_config": meta.get("train_config", cfg_dict),
         "waldo_config": payload["config"],
-        "curves": [],
+        "curves": _weights_curves(parent, steps),
         "wall_s": float(meta.get("wall_s", 0.0)),
     }
+
+
+def _weights_curves(weights: Path, steps: int) -> list[list[float]]:
+    """The curves that came with network-only weights, so a fork's curves show the whole history:
+    ``<name>_curves.csv`` beside shipped weights (``waldo/weights/waldo_curves.csv``) or a run's
+    ``curves.csv`` beside its ``final.pt``; rows of steps below ``steps`` only. [] when there are
+    none, or their columns are not this version's (the fork's curves then start at its first step)."""
+    for path in (weights.with_name(f"{weights.stem}_curves.csv"), weights.with_name("curves.csv")):
+        if not path.is_file():
+            continue
+        try:
+            curves = read_curves(path)
+        except (OSError, ValueError) as exc:
+            logger.warning("ignoring %s: %s", path, exc)
+            return []
+        if tuple(curves) != CURVE_COLUMNS:
+            logger.warning("ignoring %s: its columns are not this version's curves columns", path)
+            return []
+        table = np.stack([curves[n] for n in CURVE_COLUMNS], axis=1)
+        return [list(map(float, r)) for r in table if r[0] < steps]
+    return []
 
 
 def _load_state(path: Path) -> dict[str, Any]:

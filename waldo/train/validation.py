@@ -137,9 +137,11 @@ def evaluate(
     device: torch.device | str = "cpu",
     seed: int = 0,
     chunk: int = 4,
+    with_dense: bool = True,
 ) -> dict[str, float]:
     """Diagnostics of ``net`` on ``vset``: keys ``<stage>_<metric>`` (the stage's last block),
-    ``<stage>_b<i>_<metric>`` (every block, 1-based) and ``*_se`` standard errors."""
+    ``<stage>_b<i>_<metric>`` (every block, 1-based) and ``*_se`` standard errors.
+    ``with_dense=False``: the coarse stage only (no ``dense_*`` keys), for probes."""
     was_training = net.training
     net.eval()
     rng = np.random.default_rng([seed, 11])
@@ -148,16 +150,18 @@ def evaluate(
     try:
         for i in range(0, len(vset), chunk):
             samples = list(vset.samples[i : i + chunk])
-            out = forward_train(net, samples, vset.init_R[i : i + chunk], vset.init_t[i : i + chunk], waldo_cfg, rng, device)
+            out = forward_train(
+                net, samples, vset.init_R[i : i + chunk], vset.init_t[i : i + chunk], waldo_cfg, rng, device, with_dense=with_dense
+            )
             obs_all = torch.as_tensor(np.stack([s.obs.points for s in samples]), dtype=torch.float32, device=device)
             model_all = torch.as_tensor(np.stack([s.model.points for s in samples]), dtype=torch.float32, device=device)
             R = torch.as_tensor(np.stack([s.R_gt for s in samples]), dtype=torch.float32, device=device)
             t = torch.as_tensor(np.stack([s.t_gt for s in samples]), dtype=torch.float32, device=device)
             sym = torch.as_tensor(vset.symmetries[i : i + chunk], dtype=torch.float32, device=device)
-            for stage, logits_list, oi, mi in (
-                ("coarse", out.coarse_logits, out.obs_coarse_idx, out.model_coarse_idx),
-                ("dense", out.dense_logits, out.obs_dense_idx, out.model_dense_idx),
-            ):
+            stages = [("coarse", out.coarse_logits, out.obs_coarse_idx, out.model_coarse_idx)]
+            if with_dense:
+                stages.append(("dense", out.dense_logits, out.obs_dense_idx, out.model_dense_idx))
+            for stage, logits_list, oi, mi in stages:
                 oi_t = torch.as_tensor(oi, dtype=torch.long, device=device)
                 mi_t = torch.as_tensor(mi, dtype=torch.long, device=device)
                 obs = torch.gather(obs_all, 1, oi_t[..., None].expand(-1, -1, 3))
