@@ -173,19 +173,28 @@ class WaldoConfig:
 _ARCH = MatcherConfig(registration_prior=True, prior_kernel=True)
 
 
+#: RANSAC + ICP runs of the registration prior in both presets (the same prior for both, so they
+#: still differ only in WALDO's extensions); chosen with K below (seventh session).
+_PRIOR_RUNS = 1
+
+
 def _waldo() -> WaldoConfig:
-    # K = 16, N = 1 and the Eq. 3 fit ranking were chosen on a seen-object validation set with
-    # the shipped 2,500-step weights (waldo/weights/waldo.json, meta.selection), never on the
-    # evaluation set: with confidence ranking K = 8 / N = 2 scored UAR 0.50 there, fit 0.65, and
-    # K = 16 / N = 1 / fit 0.68 (a second dense pass did not pay at this training stage).
-    return WaldoConfig(name="waldo", matcher=_ARCH, pipeline=PipelineConfig(hypotheses=16, refine_steps=1, pose_ranking="fit"))
+    # K = 4, N = 1, the Eq. 3 fit ranking and one prior run were chosen on a seen-object validation
+    # set with the seventh session's weights (waldo/weights/waldo.json, meta.selection), never on the
+    # evaluation set: UAR 0.765 there, against 0.762 at K = 16 / 3 prior runs (the sixth session's
+    # preset), 0.749 at K = 4 / 3 runs, 0.704 with N = 2 and 0.716 ranked by confidence; at less than
+    # half the time per instance.
+    return WaldoConfig(
+        name="waldo", matcher=_ARCH,
+        pipeline=PipelineConfig(hypotheses=4, refine_steps=1, pose_ranking="fit", prior_runs=_PRIOR_RUNS),
+    )
 
 
 def _sam6d() -> WaldoConfig:
     return WaldoConfig(
         name="sam6d",
         matcher=dataclasses.replace(_ARCH, token_layout="shared"),
-        pipeline=PipelineConfig(sampling="uniform", hypotheses=1, refine_steps=1),
+        pipeline=PipelineConfig(sampling="uniform", hypotheses=1, refine_steps=1, prior_runs=_PRIOR_RUNS),
     )
 
 

@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import logging
 import re
+import shlex
 import shutil
 from collections import OrderedDict
 from pathlib import Path
@@ -344,7 +345,7 @@ def _run(args: argparse.Namespace) -> int:
         waldo_cfg,
         resume=args.resume,
         progress=not args.no_progress,
-        extra_record={"data_recipe": recipe, "augment_preset": args.augment or args.preset, "command": "waldo-bench train"},
+        extra_record={"data_recipe": recipe, "augment_preset": args.augment or args.preset, "command": shlex.join(["waldo-bench", *getattr(args, "argv", ["train"])])},
         init_from=args.init_from,
         validation=(
             functools.partial(build_validation_sets, args.validation_size, *world_args[1:], cfg.data)

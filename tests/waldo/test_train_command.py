@@ -22,6 +22,7 @@ def test_train_command_runs_on_simulated_scenes(tmp_path, capsys):
         assert (out / name).is_file(), name
     record = json.loads((out / "run.json").read_text())
     assert record["steps"] == 2 and record["preset"] == "sam6d"
+    assert record["command"].startswith("waldo-bench train --preset sam6d --config") and "--steps 2" in record["command"]
     recipe = record["data_recipe"]
     assert recipe["objects_train"] == ["bbq_sauce"] and recipe["procedural_shapes"] == 1
     assert len(recipe["occlusion_bands"]) == 10
