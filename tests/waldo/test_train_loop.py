@@ -154,6 +154,22 @@ def test_fork_from_network_only_weights_continues_the_step_count(world_factory, 
     assert record["steps"] == 5
 
 
+def test_fork_from_shipped_weights_takes_their_curves_file_and_ignores_a_foreign_one(world_factory, full_run, tmp_path):
+    """Shipped weights keep their curves as ``<name>_curves.csv`` (``waldo/weights/waldo_curves.csv``):
+    a fork shows that history; a curves file of other columns is ignored, not misread."""
+    import shutil
+
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    shutil.copy(full_run[1].weights_path, shipped / "mynet.pt")
+    shutil.copy(full_run[0] / "curves.csv", shipped / "mynet_curves.csv")
+    train(world_factory, tmp_path / "a", _cfg(4), tiny_config(), progress=False, init_from=shipped / "mynet.pt")
+    assert read_curves(tmp_path / "a" / "curves.csv")["step"].tolist() == [0, 1, 2, 3]
+    (shipped / "mynet_curves.csv").write_text("step,something_else\n0,1.0\n")
+    train(world_factory, tmp_path / "b", _cfg(4), tiny_config(), progress=False, init_from=shipped / "mynet.pt")
+    assert read_curves(tmp_path / "b" / "curves.csv")["step"].tolist() == [3]
+
+
 def test_fork_grafts_the_registration_prior_onto_weights_without_one(world_factory, tmp_path):
     """Weights trained without the prior fork into a run that reads one: every parent parameter is
     kept, the prior's embedding is new and listed in the record, the step count continues."""
