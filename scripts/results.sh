@@ -10,7 +10,7 @@ export MUJOCO_GL=egl OMP_WAIT_POLICY=PASSIVE
 wb=.venv/bin/waldo-bench
 $wb scenes --out runs/eval_unseen --deciles all --count 30 --seed 2026
 # the evaluation is also stored in the shipped weights' records (meta.evaluation)
-$wb ablate --dataset runs/eval_unseen --out results/ablation.json \
+$wb ablate --dataset runs/eval_unseen --methods waldo,sam6d,fpfh-icp --ablation-per-decile 5 --out results/ablation.json \
   --record waldo/weights/waldo.json --record waldo/weights/sam6d.json --record waldo/weights/waldo_noaug.json \
   --dataset-note "waldo-bench scenes --out runs/eval_unseen --deciles all --count 30 --seed 2026 (unseen test-split objects, ground-truth visible masks; 300 images, one occlusion target each)"
 $wb bench --methods waldo,sam6d,vit-ransac,fpfh-icp --dataset runs/eval_unseen --per-decile 10 --md results/bench.md
