@@ -9,11 +9,13 @@ from waldo.errors import WaldoError
 
 def test_presets_switch_off_the_extensions_for_sam6d():
     w, s = preset("waldo"), preset("sam6d")
-    assert (w.pipeline.sampling, w.pipeline.hypotheses, w.matcher.token_layout) == ("dynamic", 16, "separate")
+    assert (w.pipeline.sampling, w.pipeline.hypotheses, w.matcher.token_layout) == ("dynamic", 4, "separate")
     assert (w.pipeline.pose_ranking, s.pipeline.pose_ranking) == ("fit", "confidence")
     assert (s.pipeline.sampling, s.pipeline.hypotheses, s.pipeline.refine_steps, s.matcher.token_layout) == (
         "uniform", 1, 1, "shared")
     assert w.matcher.coarse_points == s.matcher.coarse_points == 196
+    # the same registration prior (and its kernel) in both: they differ only in WALDO's extensions
+    assert w.matcher.prior_kernel and s.matcher.prior_kernel and w.pipeline.prior_runs == s.pipeline.prior_runs
 
 
 def test_yaml_and_json_round_trip(tmp_path):

@@ -56,7 +56,8 @@ def test_every_block_returns_logits_with_token_row_and_column():
     nrm = torch.nn.functional.normalize(torch.randn(B, Nc, 3), dim=-1)
     with torch.no_grad():
         prior = torch.randn(B, Nc, net.prior_dim)
-        coarse = net.coarse_logits(emb, pts, nrm, emb, pts, nrm, all_blocks=True, prior_o=prior, prior_m=prior)
+        pose = (torch.eye(3).expand(B, 3, 3), torch.zeros(B, 3), torch.ones(B))
+        coarse = net.coarse_logits(emb, pts, nrm, emb, pts, nrm, all_blocks=True, prior_o=prior, prior_m=prior, prior_pose=pose)
         assert len(coarse) == cfg.matcher.coarse_blocks and coarse[0].shape == (B, Nc + 1, Nc + 1)
         embd = torch.randn(B, Nd, cfg.matcher.width)
         ptsd = torch.randn(B, Nd, 3)
