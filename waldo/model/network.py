@@ -83,7 +83,6 @@ class WaldoNet(nn.Module):
         if prior_kernel:
             self.prior_gain = nn.Parameter(torch.full((coarse_blocks,), PRIOR_GAIN_INIT))
             self.prior_log_sigma = nn.Parameter(torch.tensor(math.log(PRIOR_SIGMA_INIT)))
-        self.temperature = temperature
         self.coarse_in = nn.Linear(width, width)
         self.dense_in = nn.Linear(width, dense_width)
         self.coarse_geo = GeometricStructureEmbedding(embed_dim, sigma_d, sigma_a_deg, angle_k)
@@ -154,7 +153,7 @@ class WaldoNet(nn.Module):
             raise ValueError("this network adds the registration prior's kernel to its coarse logits; pass prior_pose")
         kernel = self.prior_kernel_matrix(pts_o, pts_m, prior_pose)
         gains = self.prior_gain if all_blocks else self.prior_gain[-1:]
-        return [lg + (g / self.temperature) * kernel for g, lg in zip(gains, logits, strict=True)]
+        return [lg + (g / self.coarse.temperature) * kernel for g, lg in zip(gains, logits, strict=True)]
 
     def prior_kernel_matrix(self, pts_o: torch.Tensor, pts_m: torch.Tensor, prior_pose: PriorPose) -> torch.Tensor:
         """(B, 1+No, 1+Nm) Gaussian closeness of every (observed, model) coarse pair under the

@@ -103,8 +103,9 @@ class TrainConfig:
     frame_cache: int = 8
     torch_threads: int | None = None  # default: every core (data workers are mostly idle: a step costs far more)
     validate_every: int = 0  # steps between validation diagnostics (0: only at the end, when sets are given)
-    # learning-rate multiplier of the registration prior's embedding (``prior_embed``): a graft
-    # adds it, zero-initialised, to a trained network, and at the base rate it grows too slowly
+    # learning-rate multiplier of the registration prior's parameters (``PRIOR_MODULES``: its
+    # embedding and its kernel): a graft adds them to a trained network (the embedding
+    # zero-initialised), and at the base rate they move too slowly
     prior_lr_mult: float = 1.0
     # train everything but the image backbone, which runs without gradients (and in eval mode, so
     # its batch-norm statistics stay); template feature maps are then computed once per template
@@ -147,17 +148,20 @@ class TrainResult:
     weights_path: Path
 
 
+#: the registration prior's kernel: its per-block gains and its width (two scalars, no weight decay)
+PRIOR_KERNEL_PARAMS = ("prior_gain", "prior_log_sigma")
+#: the registration prior's parameters: its embedding and its kernel (new in a graft, so they learn
+#: at ``prior_lr_mult``)
+PRIOR_MODULES = ("prior_embed.", *PRIOR_KERNEL_PARAMS)
 #: what ``stages="coarse"`` trains: the coarse matcher and its inputs of its own. The point
 #: embedding also feeds the dense stage, so it stays frozen with it (training it on the coarse loss
 #: alone moved the dense stage's inputs: unseen dense corr 0.59 -> 0.56 in 100 steps).
-COARSE_MODULES = ("prior_embed.", "prior_gain", "prior_log_sigma", "coarse_in.", "coarse_geo.", "coarse.")
-#: the registration prior's parameters: its embedding and its kernel's gains and width (new in a
-#: graft, so they learn at ``prior_lr_mult``; the kernel's two scalars without weight decay)
-PRIOR_MODULES = ("prior_embed.", "prior_gain", "prior_log_sigma")
+COARSE_MODULES = (*PRIOR_MODULES, "coarse_in.", "coarse_geo.", "coarse.")
 
 
 def _optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
-    """AdamW; the registration prior's embedding (if any) in a second group at ``prior_lr_mult``.
+    """AdamW; the registration prior's embedding and its kernel (if any) in groups of their own at
+    ``prior_lr_mult``, the kernel's without weight decay.
     With ``freeze_backbone`` the backbone's parameters stop requiring grad and are left out."""
     if cfg.freeze_backbone:
         for p in net.backbone.parameters():
@@ -168,7 +172,7 @@ def _optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
                 p.requires_grad_(False)
     trainable = [(n, p) for n, p in net.named_parameters() if p.requires_grad]
     prior = [p for n, p in trainable if n.startswith("prior_embed.")]
-    kernel = [p for n, p in trainable if n.startswith(PRIOR_MODULES[1:])]
+    kernel = [p for n, p in trainable if n.startswith(PRIOR_KERNEL_PARAMS)]
     rest = [p for n, p in trainable if not n.startswith(PRIOR_MODULES)]
     groups: list[dict[str, Any]] = [{"params": rest, "lr_mult": 1.0}]
     if prior:
@@ -606,7 +610,7 @@ def _fork(parent: Path, ckpt_path: Path, cfg_dict: dict[str, Any], waldo_cfg: Wa
     parent_waldo = config_from_dict(state["waldo_config"])
     mismatch = architecture_mismatch(parent_waldo, waldo_cfg)
     grafted: list[str] = []
-    added = {k: True for k in PRIOR_FIELDS if getattr(waldo_cfg.matcher, k) and not getattr(parent_waldo.matcher, k)}
+    added = [k for k in PRIOR_FIELDS if getattr(waldo_cfg.matcher, k) and not getattr(parent_waldo.matcher, k)]
     if added and not architecture_mismatch(parent_waldo.replace(**{f"matcher.{k}": True for k in added}), waldo_cfg):
         state, grafted = _graft_prior(state, parent_waldo, waldo_cfg)
         mismatch = []
