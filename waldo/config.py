@@ -32,6 +32,7 @@ from typing import Any, Literal
 import yaml
 
 from waldo.errors import WaldoError
+from waldo.prior import REGISTRATIONS
 
 __all__ = [
     "BackboneConfig",
@@ -137,6 +138,11 @@ class PipelineConfig:
     # RANSAC + ICP runs of the registration prior (networks with matcher.registration_prior); the
     # best by ICP score is kept. More runs: a more reliable prior, ~60-80 ms each on this CPU.
     prior_runs: int = 3
+    # How the prior registers (waldo.prior.REGISTRATIONS): "compact" (the sixth session's: FPFH radii
+    # 0.2 / 0.4 radius on a 0.06 grid, ICP down to 0.04) or "fpfh-icp" (the fpfh-icp baseline's tuned
+    # settings: FPFH radius 0.8 on a 0.1 grid, a fine ICP on a 0.03 cloud against the whole model).
+    # Training-free, so it can change without retraining: the network reads the pose, not how it was found.
+    prior_registration: str = "compact"
 
 
 @dataclass(frozen=True)
@@ -273,6 +279,8 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError("matcher.prior_kernel needs matcher.registration_prior (the kernel reads the prior's pose); switch both off together")
     if p.prior_runs < 1:
         raise WaldoError(f"pipeline.prior_runs={p.prior_runs} must be >= 1")
+    if p.prior_registration not in REGISTRATIONS:
+        raise WaldoError(f"pipeline.prior_registration={p.prior_registration!r}; expected one of {sorted(REGISTRATIONS)}")
     if len(m.sa_radii) != len(m.sa_samples):
         raise WaldoError("matcher.sa_radii and matcher.sa_samples must have the same length")
 

@@ -35,7 +35,7 @@ from waldo.geometry import ball_query
 from waldo.hypotheses import token_probabilities
 from waldo.model.network import WaldoNet
 from waldo.observation import ProcessedObservation, masked_crop, process_observation
-from waldo.prior import RegistrationPrior, model_reference, prior_features, registration_prior
+from waldo.prior import REGISTRATIONS, RegistrationPrior, model_reference, prior_features, registration_prior
 from waldo.sampling import (
     farthest_point_sampling,
     inverse_distance_interpolate,
@@ -314,7 +314,8 @@ def observation_prior(
         return None
     ref_pts, ref_nrm = model_reference(model)
     seed = int(rng.integers(2**31 - 1))
-    return registration_prior(obs.points, obs.normals, ref_pts, ref_nrm, config.pipeline.prior_runs, seed)
+    settings = REGISTRATIONS[config.pipeline.prior_registration]
+    return registration_prior(obs.points, obs.normals, ref_pts, ref_nrm, config.pipeline.prior_runs, seed, settings)
 
 
 def coarse_prior_features(

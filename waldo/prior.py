@@ -40,27 +40,73 @@ from waldo.errors import ObservationError
 from waldo.identity_cache import IdentityCache
 from waldo.types import ObjectModel
 
-__all__ = ["PRIOR_DIM", "RegistrationPrior", "model_reference", "registration_prior", "prior_features"]
+__all__ = [
+    "FPFH_ICP_REGISTRATION", "PRIOR_DIM", "REGISTRATIONS", "RegistrationPrior", "RegistrationSettings", "model_reference",
+    "registration_prior", "prior_features",
+]
 
 #: Fourier frequencies (cycles per radius) of the coordinate features: 0.25 resolves the object's
 #: halves, 4 resolves ~0.1 radius, finer than the 0.2-radius coarse correspondence tolerance.
 FREQUENCIES = (0.25, 0.5, 1.0, 2.0, 4.0)
 #: coordinates (3 x sin/cos x frequencies), closeness to the other cloud, prior-found flag
 PRIOR_DIM = 3 * 2 * len(FREQUENCIES) + 2
-#: FPFH radii of the registration (normalised units), as the descriptor recipe's
-RADII = (0.2, 0.4)
-#: RANSAC inlier distance and the closeness scale (normalised units; 0.15 = the label threshold)
+#: the closeness scale of the features (normalised units; 0.15 = the label threshold)
 INLIER_DISTANCE = 0.15
-#: the two point-to-plane ICP stages that refine and score each RANSAC run (normalised units)
-ICP_DISTANCES = (0.1, 0.04)
 ICP_ITERATIONS = 20
-RANSAC_ITERATIONS = 50_000
 RANSAC_CONFIDENCE = 0.999
 MIN_VOXELS = 6
 
-#: per object: the model side's voxel grid and features, and its normalised reference cloud
+
+@dataclass(frozen=True)
+class RegistrationSettings:
+    """How the prior registers the observed cloud to the model; lengths in normalised units
+    (object radius = 1).
+
+    voxel: the grid both clouds are downsampled to for FPFH and RANSAC.
+    fpfh_radii: FPFH feature radii; the histograms of several radii are concatenated
+    (Hellinger-mapped, so nearest-neighbour matching weighs every bin alike).
+    inlier_distance: RANSAC's inlier distance and distance pre-check.
+    icp_distances: the successive point-to-plane ICP stages refining each RANSAC run; the last
+    one also scores the run (fitness x (1 - inlier rmse / distance)).
+    icp_voxel: 0: ICP registers the RANSAC grids; > 0: the observed cloud downsampled to this
+    voxel against the whole model reference (finer, and dearer).
+    ransac_iterations: Open3D's RANSAC iteration cap (confidence 0.999).
+
+    The defaults are the sixth session's (the descriptor recipe's radii, a 0.04 fine ICP);
+    ``FPFH_ICP_REGISTRATION`` is the ``fpfh-icp`` baseline's tuned settings in these units.
+    """
+
+    voxel: float = 0.06
+    fpfh_radii: tuple[float, ...] = (0.2, 0.4)
+    inlier_distance: float = INLIER_DISTANCE
+    icp_distances: tuple[float, ...] = (0.1, 0.04)
+    icp_voxel: float = 0.0
+    ransac_iterations: int = 50_000
+
+    def __post_init__(self) -> None:
+        lengths = (self.voxel, self.inlier_distance, *self.fpfh_radii, *self.icp_distances)
+        if not self.fpfh_radii or not self.icp_distances or not all(np.isfinite(v) and v > 0 for v in lengths):
+            raise ValueError(
+                f"RegistrationSettings: voxel, inlier_distance, fpfh_radii and icp_distances must be positive "
+                f"(normalised units, radius = 1); got {self}"
+            )
+        if not np.isfinite(self.icp_voxel) or self.icp_voxel < 0 or self.ransac_iterations < 1:
+            raise ValueError(f"RegistrationSettings: icp_voxel must be >= 0 and ransac_iterations >= 1; got {self}")
+
+
+#: ``waldo.baselines.fpfh_icp``'s defaults (voxel 0.05 diameter, FPFH radius 8 voxels, inlier
+#: distance 1.5 voxels, ICP at 3 then 1 voxels on a 0.015-diameter observed cloud) in radius units
+FPFH_ICP_REGISTRATION = RegistrationSettings(
+    voxel=0.1, fpfh_radii=(0.8,), inlier_distance=0.15, icp_distances=(0.3, 0.1), icp_voxel=0.03
+)
+
+#: the named registration recipes ``pipeline.prior_registration`` chooses from
+REGISTRATIONS: dict[str, RegistrationSettings] = {"compact": RegistrationSettings(), "fpfh-icp": FPFH_ICP_REGISTRATION}
+
+#: per object and settings: the model side's voxel grid and features, and its normalised reference cloud
 _MODEL_CACHE: IdentityCache[tuple[object, object]] = IdentityCache(64)
 _REFERENCE_CACHE: IdentityCache[tuple[np.ndarray, np.ndarray]] = IdentityCache(64)
+_REFERENCE_CLOUD_CACHE: IdentityCache[object] = IdentityCache(64)
 
 
 @dataclass(frozen=True)
@@ -90,18 +136,32 @@ def model_reference(model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
     return _REFERENCE_CACHE.get(model.points_mm, compute)
 
 
-def _fpfh_cloud(points: np.ndarray, normals: np.ndarray) -> tuple[object, object]:
+def _fpfh_cloud(points: np.ndarray, normals: np.ndarray, settings: RegistrationSettings) -> tuple[object, object]:
     """The voxel grid of a cloud and its FPFH histograms as an Open3D ``Feature`` (dims x points)."""
     import open3d as o3d
 
-    cloud, hist = voxel_fpfh(points, normals, RADII)
+    cloud, hist = voxel_fpfh(points, normals, settings.fpfh_radii, settings.voxel)
     feature = o3d.pipelines.registration.Feature()
     feature.data = hist.T
     return cloud, feature
 
 
-def _model_side(model_points: np.ndarray, model_normals: np.ndarray) -> tuple[object, object]:
-    return _MODEL_CACHE.get(model_points, lambda: _fpfh_cloud(model_points, model_normals))
+def _model_side(model_points: np.ndarray, model_normals: np.ndarray, settings: RegistrationSettings) -> tuple[object, object]:
+    tag = (settings.voxel, settings.fpfh_radii)
+    return _MODEL_CACHE.get(model_points, lambda: _fpfh_cloud(model_points, model_normals, settings), tag=tag)
+
+
+def _unit_cloud(points: np.ndarray, normals: np.ndarray, voxel: float = 0.0) -> object:
+    """An Open3D cloud with unit normals, downsampled to ``voxel`` when > 0."""
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud()
+    cloud.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
+    cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    if voxel > 0:
+        cloud = cloud.voxel_down_sample(float(voxel))
+    cloud.normalize_normals()
+    return cloud
 
 
 def registration_prior(
@@ -111,14 +171,16 @@ def registration_prior(
     model_normals: np.ndarray,
     runs: int = 3,
     seed: int = 0,
+    settings: RegistrationSettings | None = None,
 ) -> RegistrationPrior:
     """The best of ``runs`` FPFH-RANSAC registrations of the observed cloud to the model cloud.
 
     obs_points / obs_normals: (No, 3) normalised observation frame (normals towards the camera);
     model_points / model_normals: (Nm, 3) model frame / radius (normals outwards). The model
     side's voxel grid and features are cached by the identity of ``model_points`` (pass the same
-    array for the same object).
+    array for the same object). settings: ``RegistrationSettings`` (default: its defaults).
     """
+    s = settings or RegistrationSettings()
     import open3d as o3d
 
     for name, a in (("obs_points", obs_points), ("obs_normals", obs_normals), ("model_points", model_points), ("model_normals", model_normals)):
@@ -130,27 +192,32 @@ def registration_prior(
     none = RegistrationPrior(R=np.eye(3), t=np.zeros(3), fitness=0.0, found=False)
     reg = o3d.pipelines.registration
     with open3d_threads(1):  # Open3D's threaded RANSAC is not reproducible
-        obs_cloud, obs_feat = _fpfh_cloud(obs_points, obs_normals)
-        mdl_cloud, mdl_feat = _model_side(model_points, model_normals)
+        obs_cloud, obs_feat = _fpfh_cloud(obs_points, obs_normals, s)
+        mdl_cloud, mdl_feat = _model_side(model_points, model_normals, s)
         if len(obs_cloud.points) < MIN_VOXELS or len(mdl_cloud.points) < MIN_VOXELS:
             return none
+        if s.icp_voxel > 0:  # a finer observed cloud against the whole reference
+            icp_source = _unit_cloud(obs_points, obs_normals, s.icp_voxel)
+            icp_target = _REFERENCE_CLOUD_CACHE.get(model_points, lambda: _unit_cloud(model_points, model_normals))
+        else:
+            icp_source, icp_target = obs_cloud, mdl_cloud
+        checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(s.inlier_distance)]
         best_T, best_score = None, 0.0
         for run in range(runs):
             o3d.utility.random.seed(int(seed * 7919 + run) % (2**31 - 1))
             res = reg.registration_ransac_based_on_feature_matching(
-                obs_cloud, mdl_cloud, obs_feat, mdl_feat, False, INLIER_DISTANCE,
-                reg.TransformationEstimationPointToPoint(False), 3,
-                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(INLIER_DISTANCE)],
-                reg.RANSACConvergenceCriteria(RANSAC_ITERATIONS, RANSAC_CONFIDENCE),
+                obs_cloud, mdl_cloud, obs_feat, mdl_feat, False, s.inlier_distance,
+                reg.TransformationEstimationPointToPoint(False), 3, checkers,
+                reg.RANSACConvergenceCriteria(s.ransac_iterations, RANSAC_CONFIDENCE),
             )
             T = res.transformation
-            for dist in ICP_DISTANCES:
+            for dist in s.icp_distances:
                 icp = reg.registration_icp(
-                    obs_cloud, mdl_cloud, dist, T, reg.TransformationEstimationPointToPlane(),
+                    icp_source, icp_target, dist, T, reg.TransformationEstimationPointToPlane(),
                     reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS),
                 )
                 T = icp.transformation
-            score = float(icp.fitness) * max(0.0, 1.0 - float(icp.inlier_rmse) / ICP_DISTANCES[-1])
+            score = float(icp.fitness) * max(0.0, 1.0 - float(icp.inlier_rmse) / s.icp_distances[-1])
             if best_T is None or score > best_score:
                 best_T, best_score = np.asarray(T), score
     if best_T is None or best_score <= 0.0:

@@ -6,10 +6,18 @@ import torch
 from conftest import with_tiny_backbone
 
 from waldo.config import preset
-from waldo.errors import ObservationError
+from waldo.errors import ObservationError, WaldoError
 from waldo.matching import build_training_sample, coarse_prior_features, forward_train
 from waldo.model.factory import build_network
-from waldo.prior import PRIOR_DIM, RegistrationPrior, model_reference, prior_features, registration_prior
+from waldo.prior import (
+    PRIOR_DIM,
+    REGISTRATIONS,
+    RegistrationPrior,
+    RegistrationSettings,
+    model_reference,
+    prior_features,
+    registration_prior,
+)
 
 # the patterned box's geometric symmetries (180 degrees about each axis)
 _BOX_SYMS = [np.diag(d) for d in ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))]
@@ -36,6 +44,27 @@ def test_prior_recovers_the_pose_up_to_the_box_symmetries(sample):
     feats = prior_features(prior, sample.obs.points, "obs", sample.model.points)
     assert feats.shape == (len(sample.obs.points), PRIOR_DIM) and feats.dtype == np.float32
     assert np.median(feats[:, -2]) > 0.5 and (feats[:, -1] == 1).all()
+
+
+@pytest.mark.parametrize("recipe", sorted(REGISTRATIONS))
+def test_every_registration_recipe_recovers_the_pose(box_scene, sample, recipe):
+    ref_pts, ref_nrm = model_reference(box_scene.model)
+    prior = registration_prior(sample.obs.points, sample.obs.normals, ref_pts, ref_nrm, runs=3, seed=0,
+                               settings=REGISTRATIONS[recipe])
+    assert prior.found and 0.2 < prior.fitness <= 1.0
+    assert min(_angle_deg(prior.R, sample.R_gt @ S) for S in _BOX_SYMS) < 15.0
+    assert np.linalg.norm(prior.t - sample.t_gt) < 0.15  # normalised units: well inside the label threshold
+
+
+def test_bad_registration_settings_and_unknown_recipes_are_refused():
+    with pytest.raises(ValueError, match="positive"):
+        RegistrationSettings(voxel=0.0)
+    with pytest.raises(ValueError, match="positive"):
+        RegistrationSettings(fpfh_radii=())
+    with pytest.raises(ValueError, match="icp_voxel"):
+        RegistrationSettings(icp_voxel=-0.1)
+    with pytest.raises(WaldoError, match="prior_registration"):
+        preset("waldo").replace(**{"pipeline.prior_registration": "teaser"})
 
 
 def test_same_seed_same_prior_and_other_seeds_draw_anew(box_scene, sample):
