@@ -143,6 +143,13 @@ class PipelineConfig:
     # settings: FPFH radius 0.8 on a 0.1 grid, a fine ICP on a 0.03 cloud against the whole model).
     # Training-free, so it can change without retraining: the network reads the pose, not how it was found.
     prior_registration: str = "compact"
+    # The prior's own (ICP-refined) pose joins the K coarse hypotheses as one more (networks with
+    # matcher.registration_prior): the dense stage refines it like the others and the ranking decides.
+    prior_hypothesis: bool = False
+    # What the "fit" ranking ranks: the refined poses only ("refined"), or the coarse hypotheses
+    # before refinement beside them ("all"), so a dense pass that moves a pose off the surface
+    # cannot replace a better fit.
+    fit_candidates: Literal["refined", "all"] = "refined"
 
 
 @dataclass(frozen=True)
@@ -267,6 +274,12 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError(f"pipeline.sampling={p.sampling!r}; expected 'dynamic' or 'uniform'")
     if p.pose_ranking not in ("confidence", "fit"):
         raise WaldoError(f"pipeline.pose_ranking={p.pose_ranking!r}; expected 'confidence' or 'fit'")
+    if p.fit_candidates not in ("refined", "all"):
+        raise WaldoError(f"pipeline.fit_candidates={p.fit_candidates!r}; expected 'refined' or 'all'")
+    if p.fit_candidates == "all" and p.pose_ranking != "fit":
+        raise WaldoError("pipeline.fit_candidates='all' needs pipeline.pose_ranking='fit' (unrefined poses have no dense confidence)")
+    if p.prior_hypothesis and not m.registration_prior:
+        raise WaldoError("pipeline.prior_hypothesis needs matcher.registration_prior (a network that reads the prior)")
     if p.svd_weights not in ("foreground", "soft"):
         raise WaldoError(f"pipeline.svd_weights={p.svd_weights!r}; expected 'foreground' or 'soft'")
     if m.token_layout not in ("separate", "shared"):

@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from waldo.checkpoint import default_weights_path, load_checkpoint
 from waldo.config import WaldoConfig, preset
 from waldo.errors import WaldoError, WeightsError
-from waldo.hypotheses import coarse_hypotheses, eq3_scores, pose_from_assignment
+from waldo.hypotheses import Hypotheses, coarse_hypotheses, eq3_scores, pose_from_assignment
 from waldo.matching import (
     DenseSet,
     ModelCloud,
@@ -245,6 +245,12 @@ class WaldoEstimator:
             n_samples=p.hypothesis_samples, n_keep=p.hypothesis_keep, power=p.hypothesis_score_power,
             min_sep_deg=p.hypothesis_min_sep_deg, min_sep_t=p.hypothesis_min_sep_t, fg_threshold=p.outlier_mask_prob,
         )
+        if p.prior_hypothesis and prior is not None and prior.found:
+            hyp = Hypotheses(
+                R=torch.cat([hyp.R, torch.as_tensor(prior.R, dtype=hyp.R.dtype)[None]]),
+                t=torch.cat([hyp.t, torch.as_tensor(prior.t, dtype=hyp.t.dtype)[None]]),
+                scores=torch.cat([hyp.scores, hyp.scores.new_zeros(1)]),
+            )
         timings["hypotheses"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -281,6 +287,8 @@ class WaldoEstimator:
             timings[f"dense_step_{step + 1}"] = time.perf_counter() - t0
         if result is None:  # unreachable: the config validates refine_steps >= 1
             raise WaldoError("pipeline.refine_steps must be >= 1")
+        if p.fit_candidates == "all":  # the unrefined hypotheses compete with their refinements
+            R, t = torch.cat([R, hyp.R.to(R)]), torch.cat([t, hyp.t.to(t)])
         if p.pose_ranking == "fit":
             # Eq. 3 on the refined poses: every observed point against the whole model cloud
             ranking = eq3_scores(

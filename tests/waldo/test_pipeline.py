@@ -5,7 +5,7 @@ from scipy.spatial import cKDTree
 
 from tests.waldo.conftest import with_tiny_backbone
 from waldo.config import preset
-from waldo.errors import ObservationError, WeightsError
+from waldo.errors import ObservationError, WaldoError, WeightsError
 from waldo.geometry import rotation_angle_deg
 from waldo.pipeline import AssignmentQuery, WaldoEstimator
 from waldo.types import Estimator, NoEstimate, Observation
@@ -151,3 +151,30 @@ def test_fit_ranking_orders_estimates_by_eq3_on_the_refined_poses(box_scene):
         posed = cloud.points * cloud.radius_mm @ e.R_cam_obj.T + e.t_cam_obj_mm
         d, _ = cKDTree(posed).query(obs_mm)
         assert e.score == pytest.approx(1.0 / np.mean(d / cloud.radius_mm), rel=1e-3)
+
+
+_BOX_SYMS = [np.diag(d) for d in ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))]
+
+
+@pytest.mark.parametrize("fit_candidates", ["all", "refined"])
+def test_the_prior_hypothesis_rescues_an_untrained_network(box_scene, fit_candidates):
+    # random weights match nothing, so their coarse hypotheses are off; the prior's ICP pose joins
+    # them and wins the fit ranking, unrefined ("all") or after the dense pass ("refined")
+    changes = {"pipeline.hypotheses": 2, "pipeline.pose_ranking": "fit", "pipeline.prior_runs": 3}
+    cfg = with_tiny_backbone(preset("waldo").replace(**changes))
+    plain = WaldoEstimator(cfg, weights="random", seed=1).estimate(box_scene.observation, box_scene.model)
+    both = cfg.replace(**{"pipeline.prior_hypothesis": True, "pipeline.fit_candidates": fit_candidates})
+    result = WaldoEstimator(both, weights="random", seed=1).estimate(box_scene.observation, box_scene.model)
+    assert len(plain) == 2 and len(result) == (2 * 3 if fit_candidates == "all" else 3)  # K + the prior (x2: unrefined too)
+    best = result[0]
+    assert best.score > plain[0].score
+    if fit_candidates == "all":  # the prior's own pose is among the candidates: near the truth
+        assert min(rotation_angle_deg(best.R_cam_obj, box_scene.R_gt @ S) for S in _BOX_SYMS) < 10.0
+        assert np.linalg.norm(best.t_cam_obj_mm - box_scene.t_gt_mm) < 0.1 * box_scene.model.diameter_mm
+
+
+def test_prior_hypothesis_and_fit_candidates_are_validated():
+    with pytest.raises(WaldoError, match="fit_candidates"):
+        preset("waldo").replace(**{"pipeline.fit_candidates": "all", "pipeline.pose_ranking": "confidence"})
+    with pytest.raises(WaldoError, match="prior_hypothesis"):
+        preset("waldo").replace(**{"pipeline.prior_hypothesis": True, "matcher.registration_prior": False, "matcher.prior_kernel": False})
