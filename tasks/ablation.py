@@ -68,7 +68,11 @@ def default_variants(methods: tuple[str, ...] = ("waldo", "sam6d", "vit-ransac")
             out.append(Variant(f"waldo N={n}", "waldo", (("pipeline.refine_steps", n),), group="N"))
     out.append(Variant("waldo uniform sampling", "waldo", (("pipeline.sampling", "uniform"),), group="sampling"))
     other = "confidence" if base.pose_ranking == "fit" else "fit"
-    out.append(Variant(f"waldo ranked by {other}", "waldo", (("pipeline.pose_ranking", other),), group="ranking"))
+    # the confidence ranks refined poses only (the unrefined ones have none)
+    ranking = (("pipeline.pose_ranking", other),) + ((("pipeline.refine_guard", False),) if other == "confidence" else ())
+    out.append(Variant(f"waldo ranked by {other}", "waldo", ranking, group="ranking"))
+    if base.refine_guard:
+        out.append(Variant("waldo without the refinement guard", "waldo", (("pipeline.refine_guard", False),), group="ranking"))
     svd = "soft" if base.svd_weights == "foreground" else "foreground"
     out.append(Variant(f"waldo dense SVD weights {svd}", "waldo", (("pipeline.svd_weights", svd),), group="svd"))
     out.append(
@@ -83,6 +87,7 @@ def default_variants(methods: tuple[str, ...] = ("waldo", "sam6d", "vit-ransac")
                 ("pipeline.hypotheses", base.hypotheses),
                 ("pipeline.refine_steps", base.refine_steps),
                 ("pipeline.pose_ranking", base.pose_ranking),
+                ("pipeline.refine_guard", base.refine_guard),
             ),
             group="augmentation",
         )

@@ -146,10 +146,10 @@ class PipelineConfig:
     # The prior's own (ICP-refined) pose joins the K coarse hypotheses as one more (networks with
     # matcher.registration_prior): the dense stage refines it like the others and the ranking decides.
     prior_hypothesis: bool = False
-    # What the "fit" ranking ranks: the refined poses only ("refined"), or the coarse hypotheses
-    # before refinement beside them ("all"), so a dense pass that moves a pose off the surface
-    # cannot replace a better fit.
-    fit_candidates: Literal["refined", "all"] = "refined"
+    # The refinement guard (needs the "fit" ranking): a hypothesis keeps its pose from before the
+    # dense pass when that pass worsens its Eq. 3 fit, so a dense stage that moves a good pose off
+    # the surface cannot make it worse (still K estimates, one per hypothesis).
+    refine_guard: bool = False
 
 
 @dataclass(frozen=True)
@@ -189,6 +189,12 @@ _ARCH = MatcherConfig(registration_prior=True, prior_kernel=True)
 #: RANSAC + ICP runs of the registration prior in both presets (the same prior for both, so they
 #: still differ only in WALDO's extensions); chosen with K below (seventh session).
 _PRIOR_RUNS = 1
+#: Both presets keep a coarse hypothesis unrefined when the dense pass worsens its Eq. 3 fit
+#: (``refine_guard``): not in either paper, a guard against this project's under-trained dense
+#: stage, which moves poses the prior's kernel made precise off the surface. Given to both presets so
+#: that they still differ only in WALDO's extensions (eighth session, waldo/weights/waldo.json
+#: meta.selection: seen-object validation UAR waldo 0.737 -> 0.833, sam6d 0.651 -> 0.807).
+_GUARD = {"pose_ranking": "fit", "refine_guard": True}
 
 
 def _waldo() -> WaldoConfig:
@@ -196,18 +202,22 @@ def _waldo() -> WaldoConfig:
     # set with the seventh session's weights (waldo/weights/waldo.json, meta.selection), never on the
     # evaluation set: UAR 0.765 there, against 0.762 at K = 16 / 3 prior runs (the sixth session's
     # preset), 0.749 at K = 4 / 3 runs, 0.704 with N = 2 and 0.716 ranked by confidence; at less than
-    # half the time per instance.
+    # half the time per instance. Eighth session, with the guard, on 150 seen-object images: 0.833 at
+    # K = 4, 0.822 at K = 2, 0.831 at K = 8, 0.833 with the fpfh-icp registration recipe and 3 runs
+    # (the preset keeps the recipe its networks were validated with), 0.835 with the prior's own pose
+    # as a fifth hypothesis.
     return WaldoConfig(
         name="waldo", matcher=_ARCH,
-        pipeline=PipelineConfig(hypotheses=4, refine_steps=1, pose_ranking="fit", prior_runs=_PRIOR_RUNS),
+        pipeline=PipelineConfig(hypotheses=4, refine_steps=1, prior_runs=_PRIOR_RUNS, **_GUARD),
     )
 
 
 def _sam6d() -> WaldoConfig:
+    # K = 1: nothing to rank; the guard only chooses between the one coarse pose and its refinement
     return WaldoConfig(
         name="sam6d",
         matcher=dataclasses.replace(_ARCH, token_layout="shared"),
-        pipeline=PipelineConfig(sampling="uniform", hypotheses=1, refine_steps=1, prior_runs=_PRIOR_RUNS),
+        pipeline=PipelineConfig(sampling="uniform", hypotheses=1, refine_steps=1, prior_runs=_PRIOR_RUNS, **_GUARD),
     )
 
 
@@ -274,10 +284,8 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError(f"pipeline.sampling={p.sampling!r}; expected 'dynamic' or 'uniform'")
     if p.pose_ranking not in ("confidence", "fit"):
         raise WaldoError(f"pipeline.pose_ranking={p.pose_ranking!r}; expected 'confidence' or 'fit'")
-    if p.fit_candidates not in ("refined", "all"):
-        raise WaldoError(f"pipeline.fit_candidates={p.fit_candidates!r}; expected 'refined' or 'all'")
-    if p.fit_candidates == "all" and p.pose_ranking != "fit":
-        raise WaldoError("pipeline.fit_candidates='all' needs pipeline.pose_ranking='fit' (unrefined poses have no dense confidence)")
+    if p.refine_guard and p.pose_ranking != "fit":
+        raise WaldoError("pipeline.refine_guard needs pipeline.pose_ranking='fit' (it compares Eq. 3 fits; unrefined poses have no dense confidence)")
     if p.prior_hypothesis and not m.registration_prior:
         raise WaldoError("pipeline.prior_hypothesis needs matcher.registration_prior (a network that reads the prior)")
     if p.svd_weights not in ("foreground", "soft"):

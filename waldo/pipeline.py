@@ -5,6 +5,10 @@ K hypotheses (Eq. 3) -> occlusion probabilities -> dense sampling (dynamic or un
 dense matching of the K hypotheses as one batch -> weighted SVD -> N refinement steps ->
 estimates ranked by post-refinement confidence (``pipeline.pose_ranking="confidence"``) or by
 Eq. 3 re-evaluated on the refined poses (``"fit"``); ``PoseEstimate.score`` is that ranking key.
+With ``pipeline.refine_guard`` a hypothesis keeps its pose from before the dense pass when that
+pass worsens its Eq. 3 fit (eighth session: the coarse hypotheses, sharpened by the prior's
+kernel, are often more precise than the third-session dense stage's refinements). ``pipeline.prior_hypothesis``
+adds the registration prior's own pose to the hypotheses.
 
 The ``sam6d`` preset runs the same code with WALDO's extensions switched off. Model-side work
 (template backbone passes, model embeddings) is done once per object and cached in memory,
@@ -177,7 +181,8 @@ class WaldoEstimator:
 
     # ------------------------------------------------------------------ per instance
     def estimate(self, observation: Observation, model: ObjectModel) -> list[PoseEstimate] | NoEstimate:
-        """Ranked estimates (best first; one per hypothesis, K of them) or ``NoEstimate``."""
+        """Ranked estimates (best first; one per hypothesis, K of them, K + 1 with the prior's
+        hypothesis) or ``NoEstimate``."""
         with torch.inference_mode():
             return self._estimate(observation, model)
 
@@ -287,13 +292,20 @@ class WaldoEstimator:
             timings[f"dense_step_{step + 1}"] = time.perf_counter() - t0
         if result is None:  # unreachable: the config validates refine_steps >= 1
             raise WaldoError("pipeline.refine_steps must be >= 1")
-        if p.fit_candidates == "all":  # the unrefined hypotheses compete with their refinements
-            R, t = torch.cat([R, hyp.R.to(R)]), torch.cat([t, hyp.t.to(t)])
         if p.pose_ranking == "fit":
             # Eq. 3 on the refined poses: every observed point against the whole model cloud
-            ranking = eq3_scores(
-                R.float().cpu(), t.float().cpu(), torch.as_tensor(obs.points), torch.as_tensor(mdl.points), tree=prepared.tree
-            )
+            def fit(R_: torch.Tensor, t_: torch.Tensor) -> torch.Tensor:
+                return eq3_scores(
+                    R_.float().cpu(), t_.float().cpu(), torch.as_tensor(obs.points), torch.as_tensor(mdl.points), tree=prepared.tree
+                )
+
+            ranking = fit(R, t)
+            if p.refine_guard:  # a hypothesis the dense pass fits worse keeps its coarse pose
+                before = fit(hyp.R, hyp.t)
+                worse = before > ranking
+                R = torch.where(worse.to(R.device)[:, None, None], hyp.R.to(R), R)
+                t = torch.where(worse.to(t.device)[:, None], hyp.t.to(t), t)
+                ranking = torch.maximum(ranking, before)
         else:
             ranking = result.confidence.float().cpu()
         timings["total"] = time.perf_counter() - t_start

@@ -80,6 +80,18 @@ def test_default_variants_cover_the_papers_ablations():
     assert len(noaug) == 1 and noaug[0].method == "waldo"
 
 
+def test_every_default_variant_is_a_valid_config():
+    from tasks.ablation import default_variants
+    from waldo.config import preset
+
+    for v in default_variants():
+        if v.method in ("waldo", "sam6d") and v.overrides:
+            cfg = preset(v.method).replace(**dict(v.overrides))  # raises on a contradictory combination
+            assert all(str(cfg.pipeline.__dict__[k.split(".")[1]]) == str(val) for k, val in v.overrides)
+    names = [v.name for v in default_variants()]
+    assert "waldo without the refinement guard" in names and len(names) == len(set(names))
+
+
 def test_record_evaluation_writes_into_a_weights_record(dataset_root, tmp_path):
     import json
 

@@ -10,7 +10,9 @@ from waldo.errors import WaldoError
 def test_presets_switch_off_the_extensions_for_sam6d():
     w, s = preset("waldo"), preset("sam6d")
     assert (w.pipeline.sampling, w.pipeline.hypotheses, w.matcher.token_layout) == ("dynamic", 4, "separate")
-    assert (w.pipeline.pose_ranking, s.pipeline.pose_ranking) == ("fit", "confidence")
+    # both keep the refinement guard (a hypothesis the dense pass fits worse keeps its coarse pose)
+    assert (w.pipeline.pose_ranking, w.pipeline.refine_guard) == (s.pipeline.pose_ranking, s.pipeline.refine_guard) == ("fit", True)
+    assert w.pipeline.prior_registration == s.pipeline.prior_registration
     assert (s.pipeline.sampling, s.pipeline.hypotheses, s.pipeline.refine_steps, s.matcher.token_layout) == (
         "uniform", 1, 1, "shared")
     assert w.matcher.coarse_points == s.matcher.coarse_points == 196

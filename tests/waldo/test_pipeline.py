@@ -42,7 +42,7 @@ def true_correspondence_oracle(R_gt, t_gt_mm, threshold=0.15):
     [
         ("waldo", {"pipeline.hypotheses": 2}),  # dynamic sampling, Gumbel-top-k
         ("waldo", {"pipeline.hypotheses": 2, "pipeline.sampling_method": "alias"}),
-        ("waldo", {"pipeline.hypotheses": 2, "pipeline.pose_ranking": "confidence"}),
+        ("waldo", {"pipeline.hypotheses": 2, "pipeline.pose_ranking": "confidence", "pipeline.refine_guard": False}),
         ("waldo", {"pipeline.hypotheses": 2, "pipeline.pose_ranking": "fit"}),
         ("sam6d", {}),  # uniform (farthest-point) dense sampling, one hypothesis
     ],
@@ -156,25 +156,39 @@ def test_fit_ranking_orders_estimates_by_eq3_on_the_refined_poses(box_scene):
 _BOX_SYMS = [np.diag(d) for d in ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))]
 
 
-@pytest.mark.parametrize("fit_candidates", ["all", "refined"])
-def test_the_prior_hypothesis_rescues_an_untrained_network(box_scene, fit_candidates):
+@pytest.mark.parametrize("guard", [True, False])
+def test_the_prior_hypothesis_rescues_an_untrained_network(box_scene, guard):
     # random weights match nothing, so their coarse hypotheses are off; the prior's ICP pose joins
-    # them and wins the fit ranking, unrefined ("all") or after the dense pass ("refined")
-    changes = {"pipeline.hypotheses": 2, "pipeline.pose_ranking": "fit", "pipeline.prior_runs": 3}
+    # them and wins the fit ranking, kept as it is by the guard, or after the dense pass without it
+    changes = {"pipeline.hypotheses": 2, "pipeline.prior_runs": 3, "pipeline.refine_guard": False}
     cfg = with_tiny_backbone(preset("waldo").replace(**changes))
     plain = WaldoEstimator(cfg, weights="random", seed=1).estimate(box_scene.observation, box_scene.model)
-    both = cfg.replace(**{"pipeline.prior_hypothesis": True, "pipeline.fit_candidates": fit_candidates})
+    both = cfg.replace(**{"pipeline.prior_hypothesis": True, "pipeline.refine_guard": guard})
     result = WaldoEstimator(both, weights="random", seed=1).estimate(box_scene.observation, box_scene.model)
-    assert len(plain) == 2 and len(result) == (2 * 3 if fit_candidates == "all" else 3)  # K + the prior (x2: unrefined too)
+    assert len(plain) == 2 and len(result) == 3  # K + the prior's
     best = result[0]
     assert best.score > plain[0].score
-    if fit_candidates == "all":  # the prior's own pose is among the candidates: near the truth
+    if guard:  # the prior's own pose is kept: near the truth
         assert min(rotation_angle_deg(best.R_cam_obj, box_scene.R_gt @ S) for S in _BOX_SYMS) < 10.0
         assert np.linalg.norm(best.t_cam_obj_mm - box_scene.t_gt_mm) < 0.1 * box_scene.model.diameter_mm
 
 
-def test_prior_hypothesis_and_fit_candidates_are_validated():
-    with pytest.raises(WaldoError, match="fit_candidates"):
-        preset("waldo").replace(**{"pipeline.fit_candidates": "all", "pipeline.pose_ranking": "confidence"})
+def test_the_refinement_guard_never_fits_worse(box_scene):
+    cfg = with_tiny_backbone(preset("waldo").replace(**{"pipeline.hypotheses": 4}))
+    guarded = WaldoEstimator(cfg, weights="random", seed=2).estimate(box_scene.observation, box_scene.model)
+    est = WaldoEstimator(cfg.replace(**{"pipeline.refine_guard": False}), weights="random", seed=2)
+    unguarded = est.estimate(box_scene.observation, box_scene.model)
+    assert len(guarded) == len(unguarded) == 4
+    # the same hypotheses: each keeps the better of its coarse and refined pose
+    assert all(g >= u - 1e-6 for g, u in zip(sorted(e.score for e in guarded), sorted(e.score for e in unguarded), strict=True))
+    coarse = est.last_diagnostics.hypotheses  # the coarse poses the guard may keep
+    kept = [e for e in guarded if any(np.allclose(e.R_cam_obj, R, atol=1e-5) for R, _ in coarse)]
+    refined = [e for e in guarded if any(np.allclose(e.R_cam_obj, u.R_cam_obj, atol=1e-6) for u in unguarded)]
+    assert len(kept) + len(refined) >= 4
+
+
+def test_prior_hypothesis_and_refine_guard_are_validated():
+    with pytest.raises(WaldoError, match="refine_guard"):
+        preset("waldo").replace(**{"pipeline.pose_ranking": "confidence"})
     with pytest.raises(WaldoError, match="prior_hypothesis"):
         preset("waldo").replace(**{"pipeline.prior_hypothesis": True, "matcher.registration_prior": False, "matcher.prior_kernel": False})
