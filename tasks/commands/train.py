@@ -76,8 +76,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train all but the image backbone (no gradients through it; template features computed once and cached)",
     )
     parser.add_argument(
-        "--stages", choices=("all", "coarse"), default="all",
-        help="train every stage (default) or only the coarse path, leaving the dense stage as it is",
+        "--stages", choices=("all", "coarse", "dense"), default="all",
+        help="train every stage (default), only the coarse path (the dense stage left as it is), or only the dense stage",
     )
     parser.add_argument("--checkpoint-every", type=int, default=50, metavar="K", help="steps between checkpoints (default 50)")
     parser.add_argument("--procedural", type=int, default=40, metavar="N", help="procedural training shapes (default 40)")

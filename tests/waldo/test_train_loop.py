@@ -225,4 +225,21 @@ def test_coarse_phase_with_a_frozen_backbone_changes_only_the_coarse_path(world_
     curves = read_curves(fork / "curves.csv")  # the parent's rows (steps 0-2) come first
     assert np.isnan(curves["loss_dense"][curves["step"] >= 3]).all() and np.isfinite(curves["loss_dense"][:3]).all()
     with pytest.raises(ConfigError, match="stages"):
-        TrainConfig(stages="dense")
+        TrainConfig(stages="fine")
+
+
+def test_dense_phase_changes_only_the_dense_stage(world_factory, full_run, tmp_path):
+    """``stages="dense"``: the backbone, point embedding, prior and coarse path keep the parent's
+    weights exactly, the dense stage learns, and the curves carry no coarse loss."""
+    parent = full_run[1].weights_path
+    fork = tmp_path / "dense_phase"
+    train(world_factory, fork, _cfg(5, freeze_backbone=True, stages="dense"), tiny_config(), progress=False, init_from=parent)
+    before, _, _ = load_checkpoint(parent)
+    after, _, _ = load_checkpoint(fork / "final.pt")
+    a, b = before.state_dict(), after.state_dict()
+    dense = ("dense_in.", "dense_geo.", "position.", "dense.")
+    frozen = [k for k in a if not k.startswith(dense)]
+    assert any(k.startswith("coarse.") for k in frozen) and all(torch.equal(a[k], b[k]) for k in frozen)
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("dense."))
+    curves = read_curves(fork / "curves.csv")
+    assert np.isnan(curves["loss_coarse"][curves["step"] >= 3]).all() and np.isfinite(curves["loss_dense"]).all()

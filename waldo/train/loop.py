@@ -113,7 +113,9 @@ class TrainConfig:
     freeze_backbone: bool = False
     # "all" (the paper's joint training) or "coarse": only the coarse matcher and its own inputs
     # (``COARSE_MODULES``) learn; the dense stage is neither run nor changed, nor is anything it reads
-    # (a coarse-only phase on trained weights: the registration prior reaches only the coarse stage)
+    # (a coarse-only phase on trained weights: the registration prior reaches only the coarse stage);
+    # or "dense": only the dense stage's own modules (``DENSE_MODULES``) learn, on the dense loss alone;
+    # the coarse stage still runs (its occlusion probabilities drive the dense sampling), unchanged
     stages: str = "all"
     data: DataConfig = field(default_factory=DataConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -122,8 +124,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.steps < 0 or self.checkpoint_every < 1 or self.warmup_steps < 0 or self.validate_every < 0:
             raise ConfigError("TrainConfig needs steps >= 0, checkpoint_every >= 1, warmup_steps >= 0 and validate_every >= 0")
-        if self.stages not in ("all", "coarse"):
-            raise ConfigError(f"TrainConfig stages={self.stages!r}; expected 'all' or 'coarse'")
+        if self.stages not in ("all", "coarse", "dense"):
+            raise ConfigError(f"TrainConfig stages={self.stages!r}; expected 'all', 'coarse' or 'dense'")
         if not self.prior_lr_mult > 0:
             raise ConfigError(f"TrainConfig prior_lr_mult={self.prior_lr_mult} must be > 0")
         if not self.lr > 0 or self.grad_clip <= 0 or self.weight_decay < 0:
@@ -157,6 +159,9 @@ PRIOR_MODULES = ("prior_embed.", *PRIOR_KERNEL_PARAMS)
 #: embedding also feeds the dense stage, so it stays frozen with it (training it on the coarse loss
 #: alone moved the dense stage's inputs: unseen dense corr 0.59 -> 0.56 in 100 steps).
 COARSE_MODULES = (*PRIOR_MODULES, "coarse_in.", "coarse_geo.", "coarse.")
+#: what ``stages="dense"`` trains: the dense matcher and its inputs of its own (the point embedding
+#: feeds the coarse stage too, so it stays frozen)
+DENSE_MODULES = ("dense_in.", "dense_geo.", "position.", "dense.")
 
 
 def _optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
@@ -166,9 +171,10 @@ def _optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
     if cfg.freeze_backbone:
         for p in net.backbone.parameters():
             p.requires_grad_(False)
-    if cfg.stages == "coarse":
+    if cfg.stages != "all":
+        own = COARSE_MODULES if cfg.stages == "coarse" else DENSE_MODULES
         for name, p in net.named_parameters():
-            if not name.startswith(COARSE_MODULES):
+            if not name.startswith(own):
                 p.requires_grad_(False)
     trainable = [(n, p) for n, p in net.named_parameters() if p.requires_grad]
     prior = [p for n, p in trainable if n.startswith("prior_embed.")]
@@ -211,14 +217,15 @@ def train_step(
     rng = np.random.default_rng([cfg.seed, 7, batch.step])  # point sampling inside the forward
     samples = list(batch.samples)
     out = forward_train(
-        net, samples, batch.init_R, batch.init_t, waldo_cfg, rng, device, template_cache, with_dense=cfg.stages == "all"
+        net, samples, batch.init_R, batch.init_t, waldo_cfg, rng, device, template_cache, with_dense=cfg.stages != "coarse"
     )
 
     def idx(a: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(a, dtype=torch.long, device=device)
 
     oc, mc, od, md = idx(out.obs_coarse_idx), idx(out.model_coarse_idx), idx(out.obs_dense_idx), idx(out.model_dense_idx)
-    blocks = [BlockLogits(lg, oc, mc, "coarse") for lg in out.coarse_logits]
+    # a dense phase learns from the dense loss alone (the coarse blocks have nothing to train)
+    blocks = [] if cfg.stages == "dense" else [BlockLogits(lg, oc, mc, "coarse") for lg in out.coarse_logits]
     blocks += [BlockLogits(lg, od, md, "dense") for lg in out.dense_logits]
     obs_pts = torch.as_tensor(np.stack([s.obs.points for s in samples]), dtype=torch.float32, device=device)
     model_pts = torch.as_tensor(np.stack([s.model.points for s in samples]), dtype=torch.float32, device=device)
