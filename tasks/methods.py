@@ -16,7 +16,7 @@ from tasks.plugins import is_plugin_spec, load_object
 __all__ = ["BUILTIN_METHODS", "build_estimator", "parse_methods", "parse_weights"]
 
 #: Built-in method names, in the order reports list them.
-BUILTIN_METHODS: tuple[str, ...] = ("waldo", "sam6d", "vit-ransac", "fpfh-icp")
+BUILTIN_METHODS: tuple[str, ...] = ("waldo", "sam6d", "vit-ransac", "fpfh-icp", "waldo-icp")
 
 
 def parse_methods(text: str) -> list[str]:
@@ -37,7 +37,7 @@ def parse_methods(text: str) -> list[str]:
 
 def build_estimator(name: str, weights: str | Path | None = None, seed: int = 0) -> Any:
     """An ``Estimator`` for ``name``; ``weights`` applies to the learned methods (None = shipped)."""
-    if name in ("waldo", "sam6d"):
+    if name in ("waldo", "sam6d", "waldo-icp"):  # waldo-icp: waldo's weights, poses refined by ICP on depth
         from waldo.pipeline import WaldoEstimator
 
         return WaldoEstimator(name, weights=weights, seed=seed)

@@ -150,6 +150,9 @@ class PipelineConfig:
     # dense pass when that pass worsens its Eq. 3 fit, so a dense stage that moves a good pose off
     # the surface cannot make it worse (still K estimates, one per hypothesis).
     refine_guard: bool = False
+    # Depth refinement (the waldo-icp preset; BOP's depth-refinement track, waldo.depth_refinement):
+    # point-to-plane ICP of the observed cloud onto the model from each final pose, then the ranking.
+    depth_refinement: bool = False
 
 
 @dataclass(frozen=True)
@@ -221,7 +224,18 @@ def _sam6d() -> WaldoConfig:
     )
 
 
-PRESETS: dict[str, Any] = {"waldo": _waldo, "sam6d": _sam6d}
+def _waldo_icp() -> WaldoConfig:
+    # waldo's network and switches, each final pose refined by ICP on the depth (reported apart:
+    # the targets are for waldo without it)
+    base = _waldo()
+    return dataclasses.replace(
+        base, name="waldo-icp", pipeline=dataclasses.replace(base.pipeline, depth_refinement=True)
+    )
+
+
+PRESETS: dict[str, Any] = {"waldo": _waldo, "sam6d": _sam6d, "waldo-icp": _waldo_icp}
+#: presets that run another preset's shipped weights (``waldo/weights/<name>.pt``)
+PRESET_WEIGHTS: dict[str, str] = {"waldo-icp": "waldo"}
 
 
 def preset(name: str) -> WaldoConfig:
@@ -284,6 +298,8 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError(f"pipeline.sampling={p.sampling!r}; expected 'dynamic' or 'uniform'")
     if p.pose_ranking not in ("confidence", "fit"):
         raise WaldoError(f"pipeline.pose_ranking={p.pose_ranking!r}; expected 'confidence' or 'fit'")
+    if p.depth_refinement and p.pose_ranking != "fit":
+        raise WaldoError("pipeline.depth_refinement needs pipeline.pose_ranking='fit' (the refined poses are re-ranked by Eq. 3)")
     if p.refine_guard and p.pose_ranking != "fit":
         raise WaldoError("pipeline.refine_guard needs pipeline.pose_ranking='fit' (it compares Eq. 3 fits; unrefined poses have no dense confidence)")
     if p.prior_hypothesis and not m.registration_prior:

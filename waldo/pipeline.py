@@ -28,7 +28,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from waldo.checkpoint import default_weights_path, load_checkpoint
-from waldo.config import WaldoConfig, preset
+from waldo.config import PRESET_WEIGHTS, WaldoConfig, preset
+from waldo.depth_refinement import icp_refine
 from waldo.errors import WaldoError, WeightsError
 from waldo.hypotheses import Hypotheses, coarse_hypotheses, eq3_scores, pose_from_assignment
 from waldo.matching import (
@@ -50,6 +51,7 @@ from waldo.matching import (
 from waldo.model.factory import build_network
 from waldo.model.network import WaldoNet
 from waldo.observation import process_observation
+from waldo.prior import model_reference
 from waldo.sampling import farthest_point_sampling
 from waldo.types import EstimateDiagnostics, NoEstimate, ObjectModel, Observation, PoseEstimate
 
@@ -106,7 +108,7 @@ def resolve_network(
         logger.warning("using RANDOM weights for %s: estimates are meaningless (smoke tests only)", config.name)
         return build_network(config, seed).eval(), config, "random"
     if weights is None:
-        path = default_weights_path(config.name)
+        path = default_weights_path(PRESET_WEIGHTS.get(config.name, config.name))
         if not path.is_file():
             raise WeightsError(
                 f"no trained weights exist for {config.name!r} (looked for {path}); train them with "
@@ -306,6 +308,13 @@ class WaldoEstimator:
                 R = torch.where(worse.to(R.device)[:, None, None], hyp.R.to(R), R)
                 t = torch.where(worse.to(t.device)[:, None], hyp.t.to(t), t)
                 ranking = torch.maximum(ranking, before)
+            if p.depth_refinement:
+                t0 = time.perf_counter()
+                ref_pts, ref_nrm = model_reference(model)
+                R_icp, t_icp = icp_refine(R.double().cpu().numpy(), t.double().cpu().numpy(), obs.points, obs.normals, ref_pts, ref_nrm)
+                R, t = torch.as_tensor(R_icp, dtype=R.dtype, device=R.device), torch.as_tensor(t_icp, dtype=t.dtype, device=t.device)
+                ranking = fit(R, t)
+                timings["depth_refinement"] = time.perf_counter() - t0
         else:
             ranking = result.confidence.float().cpu()
         timings["total"] = time.perf_counter() - t_start

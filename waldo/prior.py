@@ -42,7 +42,7 @@ from waldo.types import ObjectModel
 
 __all__ = [
     "FPFH_ICP_REGISTRATION", "PRIOR_DIM", "REGISTRATIONS", "RegistrationPrior", "RegistrationSettings", "model_reference",
-    "registration_prior", "prior_features",
+    "reference_cloud", "registration_prior", "prior_features", "unit_cloud",
 ]
 
 #: Fourier frequencies (cycles per radius) of the coordinate features: 0.25 resolves the object's
@@ -151,7 +151,7 @@ def _model_side(model_points: np.ndarray, model_normals: np.ndarray, settings: R
     return _MODEL_CACHE.get(model_points, lambda: _fpfh_cloud(model_points, model_normals, settings), tag=tag)
 
 
-def _unit_cloud(points: np.ndarray, normals: np.ndarray, voxel: float = 0.0) -> object:
+def unit_cloud(points: np.ndarray, normals: np.ndarray, voxel: float = 0.0) -> object:
     """An Open3D cloud with unit normals, downsampled to ``voxel`` when > 0."""
     import open3d as o3d
 
@@ -162,6 +162,12 @@ def _unit_cloud(points: np.ndarray, normals: np.ndarray, voxel: float = 0.0) -> 
         cloud = cloud.voxel_down_sample(float(voxel))
     cloud.normalize_normals()
     return cloud
+
+
+def reference_cloud(model_points: np.ndarray, model_normals: np.ndarray) -> object:
+    """The whole reference cloud (``model_reference``'s arrays) as an Open3D cloud, cached by the
+    identity of ``model_points``: the fine ICP's target."""
+    return _REFERENCE_CLOUD_CACHE.get(model_points, lambda: unit_cloud(model_points, model_normals))
 
 
 def registration_prior(
@@ -197,8 +203,8 @@ def registration_prior(
         if len(obs_cloud.points) < MIN_VOXELS or len(mdl_cloud.points) < MIN_VOXELS:
             return none
         if s.icp_voxel > 0:  # a finer observed cloud against the whole reference
-            icp_source = _unit_cloud(obs_points, obs_normals, s.icp_voxel)
-            icp_target = _REFERENCE_CLOUD_CACHE.get(model_points, lambda: _unit_cloud(model_points, model_normals))
+            icp_source = unit_cloud(obs_points, obs_normals, s.icp_voxel)
+            icp_target = reference_cloud(model_points, model_normals)
         else:
             icp_source, icp_target = obs_cloud, mdl_cloud
         checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(s.inlier_distance)]

@@ -41,7 +41,7 @@ __all__ = ["register", "run", "make_estimator"]
 
 log = logging.getLogger(__name__)
 
-METHODS = ("waldo", "sam6d", "vit-ransac")
+METHODS = ("waldo", "sam6d", "vit-ransac", "waldo-icp")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
