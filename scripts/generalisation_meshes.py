@@ -9,7 +9,15 @@ geometry can tell their poses:
 * ``mallet``: a 110 mm cylindrical handle in a 70 x 30 x 30 mm head, off its centre;
 * ``stepped_block``: three stacked blocks shrinking and shifted to one side.
 
-Usage: ``python scripts/generalisation_meshes.py OUT_DIR`` (prints the ``--mesh`` flags).
+A second, disjoint set of four (``--validation``) is for *choosing* inference switches for such
+objects without looking at the evaluation shapes (eighth session):
+
+* ``t_bar``: a 70 x 15 mm bar on a 15 x 55 mm stem, 25 mm thick;
+* ``cross_prism``: a plus sign, 80 mm across with 22 mm arms, 28 mm thick;
+* ``wedge``: a right-triangular prism, 90 x 45 mm legs, 40 mm deep;
+* ``u_channel``: a U profile, 70 x 50 mm outside with 12 mm walls, 45 mm long.
+
+Usage: ``python scripts/generalisation_meshes.py OUT_DIR [--validation]`` (prints the ``--mesh`` flags).
 """
 
 from __future__ import annotations
@@ -53,14 +61,36 @@ def meshes() -> dict[str, trimesh.Trimesh]:
     return out
 
 
+def _triangular_prism(legs_mm: tuple[float, float], depth_mm: float) -> trimesh.Trimesh:
+    verts2d = np.array([[0.0, 0.0], [legs_mm[0], 0.0], [0.0, legs_mm[1]]])
+    mesh = trimesh.creation.extrude_triangulation(verts2d, np.array([[0, 1, 2]]), depth_mm)
+    mesh.apply_translation([0.0, 0.0, -depth_mm / 2])
+    return mesh
+
+
+def validation_meshes() -> dict[str, trimesh.Trimesh]:
+    """The four validation meshes (disjoint from ``meshes()``), centred, in mm."""
+    out = {
+        "t_bar": trimesh.util.concatenate([_box((70, 15, 25), (0, 32.5, 0)), _box((15, 55, 25), (0, -2.5, 0))]),
+        "cross_prism": trimesh.util.concatenate([_box((80, 22, 28), (0, 0, 0)), _box((22, 80, 28), (0, 0, 0))]),
+        "wedge": _triangular_prism((90.0, 45.0), 40.0),
+        "u_channel": trimesh.util.concatenate(
+            [_box((70, 12, 45), (0, -19, 0)), _box((12, 50, 45), (-29, 0, 0)), _box((12, 50, 45), (29, 0, 0))]
+        ),
+    }
+    for m in out.values():
+        m.apply_translation(-m.bounds.mean(axis=0))
+    return out
+
+
 def main(argv: list[str]) -> int:
-    if len(argv) != 1:
+    if len(argv) not in (1, 2) or (len(argv) == 2 and argv[1] != "--validation"):
         print(__doc__)
         return 2
     out = Path(argv[0])
     out.mkdir(parents=True, exist_ok=True)
     flags = []
-    for name, mesh in meshes().items():
+    for name, mesh in (validation_meshes() if len(argv) == 2 else meshes()).items():
         path = out / f"{name}.stl"
         mesh.export(path)
         flags.append(f"--mesh {path}:mm")

@@ -228,8 +228,8 @@ def record_evaluation(
     key: str = "evaluation",
 ) -> None:
     """Store the evaluation in a shipped weights record (``waldo/weights/<name>.json``,
-    under ``meta.<key>``: ``evaluation``, or ``selection`` for the validation that chose the
-    inference switches), replacing an older one; written atomically."""
+    under ``meta.<key>``: ``evaluation``, or ``selection`` / ``selection_meshes`` for the
+    validations that chose the inference switches), replacing an older one; written atomically."""
     from waldo.errors import WeightsError
 
     try:

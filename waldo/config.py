@@ -189,9 +189,14 @@ class WaldoConfig:
 _ARCH = MatcherConfig(registration_prior=True, prior_kernel=True)
 
 
-#: RANSAC + ICP runs of the registration prior in both presets (the same prior for both, so they
-#: still differ only in WALDO's extensions); chosen with K below (seventh session).
-_PRIOR_RUNS = 1
+#: The registration prior of both presets (the same prior for both, so they still differ only in
+#: WALDO's extensions): the fpfh-icp baseline's tuned recipe, best of 3 runs. Eighth session, chosen on
+#: two validation sets disjoint from the evaluation: 150 seen-object images (UAR 0.833, tied with the
+#: seventh session's one "compact" run) and 100 images of four untextured meshes that are neither in
+#: the library nor among the generalisation check's (scripts/generalisation_meshes.py --validation):
+#: 0.655 against 0.423 for one compact run, 0.572 for three, 0.566 for one fpfh-icp run.
+_PRIOR_RUNS = 3
+_PRIOR_REGISTRATION = "fpfh-icp"
 #: Both presets keep a coarse hypothesis unrefined when the dense pass worsens its Eq. 3 fit
 #: (``refine_guard``): not in either paper, a guard against this project's under-trained dense
 #: stage, which moves poses the prior's kernel made precise off the surface. Given to both presets so
@@ -201,17 +206,15 @@ _GUARD = {"pose_ranking": "fit", "refine_guard": True}
 
 
 def _waldo() -> WaldoConfig:
-    # K = 4, N = 1, the Eq. 3 fit ranking and one prior run were chosen on a seen-object validation
-    # set with the seventh session's weights (waldo/weights/waldo.json, meta.selection), never on the
-    # evaluation set: UAR 0.765 there, against 0.762 at K = 16 / 3 prior runs (the sixth session's
-    # preset), 0.749 at K = 4 / 3 runs, 0.704 with N = 2 and 0.716 ranked by confidence; at less than
-    # half the time per instance. Eighth session, with the guard, on 150 seen-object images: 0.833 at
-    # K = 4, 0.822 at K = 2, 0.831 at K = 8, 0.833 with the fpfh-icp registration recipe and 3 runs
-    # (the preset keeps the recipe its networks were validated with), 0.835 with the prior's own pose
-    # as a fifth hypothesis.
+    # K = 4, N = 1 and the Eq. 3 fit ranking were chosen on a seen-object validation set with the
+    # seventh session's weights (waldo/weights/waldo.json, meta.selection), never on the evaluation
+    # set. Eighth session, with the guard, on 150 seen-object images: 0.833 at K = 4, 0.822 at K = 2,
+    # 0.831 at K = 8, 0.835 with the prior's own pose as a fifth hypothesis; the prior as above.
     return WaldoConfig(
         name="waldo", matcher=_ARCH,
-        pipeline=PipelineConfig(hypotheses=4, refine_steps=1, prior_runs=_PRIOR_RUNS, **_GUARD),
+        pipeline=PipelineConfig(
+            hypotheses=4, refine_steps=1, prior_runs=_PRIOR_RUNS, prior_registration=_PRIOR_REGISTRATION, **_GUARD
+        ),
     )
 
 
@@ -220,7 +223,10 @@ def _sam6d() -> WaldoConfig:
     return WaldoConfig(
         name="sam6d",
         matcher=dataclasses.replace(_ARCH, token_layout="shared"),
-        pipeline=PipelineConfig(sampling="uniform", hypotheses=1, refine_steps=1, prior_runs=_PRIOR_RUNS, **_GUARD),
+        pipeline=PipelineConfig(
+            sampling="uniform", hypotheses=1, refine_steps=1, prior_runs=_PRIOR_RUNS, prior_registration=_PRIOR_REGISTRATION,
+            **_GUARD,
+        ),
     )
 
 

@@ -28,8 +28,9 @@ def register(subparsers: Any) -> None:
         help="also store the evaluation in this weights record (waldo/weights/<name>.json); repeatable",
     )
     p.add_argument(
-        "--record-key", default="evaluation", choices=("evaluation", "selection"),
-        help="where --record stores it: the evaluation, or the validation that chose the preset (default evaluation)",
+        "--record-key", default="evaluation", choices=("evaluation", "selection", "selection_meshes"),
+        help="where --record stores it: the evaluation, or a validation that chose the preset: 'selection' (seen "
+        "objects) or 'selection_meshes' (untextured validation meshes); default evaluation",
     )
     p.add_argument("--dataset-note", default=None, help="how the dataset was made, for --record (default: its path)")
     p.add_argument("--no-progress", action="store_true")

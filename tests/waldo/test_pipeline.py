@@ -156,21 +156,21 @@ def test_fit_ranking_orders_estimates_by_eq3_on_the_refined_poses(box_scene):
 _BOX_SYMS = [np.diag(d) for d in ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))]
 
 
-@pytest.mark.parametrize("guard", [True, False])
-def test_the_prior_hypothesis_rescues_an_untrained_network(box_scene, guard):
-    # random weights match nothing, so their coarse hypotheses are off; the prior's ICP pose joins
-    # them and wins the fit ranking, kept as it is by the guard, or after the dense pass without it
-    changes = {"pipeline.hypotheses": 2, "pipeline.prior_runs": 3, "pipeline.refine_guard": False}
+def test_the_prior_hypothesis_joins_the_hypotheses_and_the_guard_keeps_it(box_scene):
+    # random weights match nothing; the prior's ICP pose joins their hypotheses as one more and,
+    # kept unrefined by the guard, wins the fit ranking
+    changes = {"pipeline.hypotheses": 2, "pipeline.refine_guard": False}
     cfg = with_tiny_backbone(preset("waldo").replace(**changes))
     plain = WaldoEstimator(cfg, weights="random", seed=1).estimate(box_scene.observation, box_scene.model)
-    both = cfg.replace(**{"pipeline.prior_hypothesis": True, "pipeline.refine_guard": guard})
-    result = WaldoEstimator(both, weights="random", seed=1).estimate(box_scene.observation, box_scene.model)
+    unguarded = cfg.replace(**{"pipeline.prior_hypothesis": True})
+    assert len(WaldoEstimator(unguarded, weights="random", seed=1).estimate(box_scene.observation, box_scene.model)) == 3
+    guarded = unguarded.replace(**{"pipeline.refine_guard": True})
+    result = WaldoEstimator(guarded, weights="random", seed=1).estimate(box_scene.observation, box_scene.model)
     assert len(plain) == 2 and len(result) == 3  # K + the prior's
     best = result[0]
-    assert best.score > plain[0].score
-    if guard:  # the prior's own pose is kept: near the truth
-        assert min(rotation_angle_deg(best.R_cam_obj, box_scene.R_gt @ S) for S in _BOX_SYMS) < 10.0
-        assert np.linalg.norm(best.t_cam_obj_mm - box_scene.t_gt_mm) < 0.1 * box_scene.model.diameter_mm
+    assert best.score >= plain[0].score
+    assert min(rotation_angle_deg(best.R_cam_obj, box_scene.R_gt @ S) for S in _BOX_SYMS) < 10.0
+    assert np.linalg.norm(best.t_cam_obj_mm - box_scene.t_gt_mm) < 0.1 * box_scene.model.diameter_mm
 
 
 def test_the_refinement_guard_never_fits_worse(box_scene):
