@@ -32,7 +32,9 @@ from waldo.errors import ObservationError
 from waldo.identity_cache import IdentityCache
 from waldo.types import ObjectModel
 
-__all__ = ["FPFH_BINS", "descriptor_dim", "fpfh_descriptors", "model_descriptors", "open3d_threads", "voxel_fpfh"]
+__all__ = [
+    "FPFH_BINS", "descriptor_dim", "fpfh_descriptors", "model_descriptors", "open3d_cloud", "open3d_threads", "voxel_fpfh",
+]
 
 FPFH_BINS = 33
 #: Voxel size of the cloud the histograms are computed on (normalised units: 1 = object radius).
@@ -90,6 +92,20 @@ def fpfh_descriptors(
     return desc
 
 
+def open3d_cloud(points: np.ndarray, normals: np.ndarray, voxel: float = 0.0) -> Any:
+    """An Open3D ``PointCloud`` of (N, 3) points and normals; downsampled to a ``voxel`` grid when
+    > 0, its averaged normals then rescaled to unit length (FPFH and point-to-plane ICP want them)."""
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud()
+    cloud.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
+    cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    if voxel > 0:
+        cloud = cloud.voxel_down_sample(float(voxel))
+        cloud.normalize_normals()
+    return cloud
+
+
 def voxel_fpfh(
     points: np.ndarray, normals: np.ndarray, radii: tuple[float, ...], voxel: float = VOXEL
 ) -> tuple[Any, np.ndarray]:
@@ -99,12 +115,7 @@ def voxel_fpfh(
     registration prior (``waldo.prior``) matches. Open3D runs single-threaded."""
     import open3d as o3d  # heavy import, only where descriptors are used
 
-    cloud = o3d.geometry.PointCloud()
-    cloud.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
-    cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
-    if voxel > 0:
-        cloud = cloud.voxel_down_sample(float(voxel))
-        cloud.normalize_normals()
+    cloud = open3d_cloud(points, normals, voxel)
     feats = []
     with open3d_threads(1):
         for r in radii:

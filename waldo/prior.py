@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from waldo.descriptors import open3d_threads, voxel_fpfh
+from waldo.descriptors import open3d_cloud, open3d_threads, voxel_fpfh
 from waldo.errors import ObservationError
 from waldo.identity_cache import IdentityCache
 from waldo.types import ObjectModel
@@ -153,14 +153,9 @@ def _model_side(model_points: np.ndarray, model_normals: np.ndarray, settings: R
 
 def unit_cloud(points: np.ndarray, normals: np.ndarray, voxel: float = 0.0) -> object:
     """An Open3D cloud with unit normals, downsampled to ``voxel`` when > 0."""
-    import open3d as o3d
-
-    cloud = o3d.geometry.PointCloud()
-    cloud.points = o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64))
-    cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
-    if voxel > 0:
-        cloud = cloud.voxel_down_sample(float(voxel))
-    cloud.normalize_normals()
+    cloud = open3d_cloud(points, normals, voxel)
+    if voxel <= 0:  # open3d_cloud normalises only what it downsampled
+        cloud.normalize_normals()
     return cloud
 
 

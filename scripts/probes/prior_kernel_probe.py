@@ -7,16 +7,13 @@ python scripts/probes/prior_kernel_probe.py PRESET SIZE GAINS SIGMAS [SET]
 The validation sets (the training command's, seeds 900001 / 900002) are built once and pickled
 under runs/probe/ (several minutes each)."""
 import itertools
-import pickle
 import sys
-from pathlib import Path
 
 import torch
+from valsets import cached_validation_sets
 
-from tasks.commands.train import _default_cache_dir, build_validation_sets
 from waldo.checkpoint import default_weights_path, load_checkpoint
 from waldo.model.factory import build_network
-from waldo.train.data import DataConfig
 from waldo.train.loss import LossConfig
 from waldo.train.validation import evaluate
 
@@ -27,13 +24,7 @@ which = sys.argv[5] if len(sys.argv) > 5 else "seen,unseen"
 torch.set_num_threads(1)
 net0, cfg, _ = load_checkpoint(default_weights_path(preset))
 cfg = cfg.replace(**{"matcher.prior_kernel": True})
-cache = Path(f"runs/probe/valsets_{preset}_{size}.pkl")
-if cache.is_file():
-    sets = pickle.loads(cache.read_bytes())
-else:
-    sets = build_validation_sets(size, str(_default_cache_dir()), 40, 640, 480, None, DataConfig(batch_size=8), cfg)
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    cache.write_bytes(pickle.dumps(sets))
+sets = cached_validation_sets(f"{preset}_{size}", size, cfg)
 net = build_network(cfg)
 missing, unexpected = net.load_state_dict(net0.state_dict(), strict=False)
 assert not unexpected and all(k.startswith("prior_") for k in missing), (missing, unexpected)

@@ -6,15 +6,12 @@ python scripts/probes/registration_probe.py PRESET SIZE RECIPE [SET]
   e.g. waldo 100 fpfh-icp seen,unseen
 The validation sets (the training command's, seeds 900001 / 900002, their priors computed with
 RECIPE) are built once and pickled under runs/probe/ (several minutes each)."""
-import pickle
 import sys
-from pathlib import Path
 
 import torch
+from valsets import cached_validation_sets
 
-from tasks.commands.train import _default_cache_dir, build_validation_sets
 from waldo.checkpoint import default_weights_path, load_checkpoint
-from waldo.train.data import DataConfig
 from waldo.train.loss import LossConfig
 from waldo.train.validation import evaluate
 
@@ -23,13 +20,7 @@ which = sys.argv[4] if len(sys.argv) > 4 else "seen,unseen"
 torch.set_num_threads(1)
 net, cfg, _ = load_checkpoint(default_weights_path(preset))
 cfg = cfg.replace(**{"pipeline.prior_registration": recipe})
-cache = Path(f"runs/probe/valsets_{preset}_{size}_{recipe}.pkl")
-if cache.is_file():
-    sets = pickle.loads(cache.read_bytes())
-else:
-    sets = build_validation_sets(size, str(_default_cache_dir()), 40, 640, 480, None, DataConfig(batch_size=8), cfg)
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    cache.write_bytes(pickle.dumps(sets))
+sets = cached_validation_sets(f"{preset}_{size}_{recipe}", size, cfg)
 net.eval()
 for vset in sets:
     if vset.name not in which.split(","):
