@@ -66,6 +66,7 @@ _METHOD_RGB = {
     "sam6d": (31, 119, 180),
     "vit-ransac": (148, 103, 189),
     "fpfh-icp": (214, 39, 140),
+    "waldo-icp": (140, 45, 4),  # waldo's orange, darker: the same estimator plus ICP
 }
 _PALETTE = [(140, 86, 75), (188, 189, 34), (23, 190, 207), (127, 127, 127), (255, 187, 120), (152, 78, 163)]
 

@@ -175,3 +175,11 @@ def test_optimize_recording_compacts_and_keeps_the_content(recording, tmp_path):
     assert set(optimized.times) == set(contents.times)
     assert optimized.n_chunks < contents.n_chunks
     assert optimized.views and optimized.recording_ids == contents.recording_ids
+
+
+def test_every_builtin_method_has_its_own_colour():
+    from tasks.methods import BUILTIN_METHODS
+    from tasks.rerun_blueprint import _METHOD_RGB, method_rgb
+
+    assert set(BUILTIN_METHODS) <= set(_METHOD_RGB)
+    assert len({method_rgb(m) for m in BUILTIN_METHODS}) == len(BUILTIN_METHODS)
