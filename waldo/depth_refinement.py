@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from waldo.descriptors import open3d_threads
-from waldo.prior import FPFH_ICP_REGISTRATION, RegistrationSettings, reference_cloud, unit_cloud
+from waldo.descriptors import open3d_cloud, open3d_threads
+from waldo.geometry import invert_rigid
+from waldo.prior import FPFH_ICP_REGISTRATION, RegistrationSettings, point_to_plane_icp, reference_cloud
 
 __all__ = ["icp_refine"]
 
@@ -37,30 +38,22 @@ def icp_refine(
     is cached by the array's identity)."""
     import open3d as o3d
 
-    reg = o3d.pipelines.registration
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
     if R.ndim != 3 or R.shape[1:] != (3, 3) or t.shape != (len(R), 3):
         raise ValueError(f"icp_refine: R must be (K, 3, 3) and t (K, 3); got {R.shape} and {t.shape}")
     R_out, t_out = R.copy(), t.copy()
     with open3d_threads(1), o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        source = unit_cloud(obs_points, obs_normals, settings.icp_voxel)
+        source = open3d_cloud(obs_points, obs_normals, settings.icp_voxel, unit_normals=True)
         target = reference_cloud(model_points, model_normals)
         if len(source.points) < 3:
             return R_out, t_out
         for k in range(len(R)):
             # ICP registers observation -> model: start from the inverse of the model -> observation pose
             T = np.eye(4)
-            T[:3, :3], T[:3, 3] = R[k].T, -R[k].T @ t[k]
-            result = None
-            for dist in settings.icp_distances:
-                result = reg.registration_icp(
-                    source, target, dist, T, reg.TransformationEstimationPointToPlane(),
-                    reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS),
-                )
-                T = np.asarray(result.transformation)
-            if result is None or result.fitness <= 0.0:
+            T[:3, :3], T[:3, 3] = invert_rigid(R[k], t[k])
+            T, result = point_to_plane_icp(source, target, T, settings.icp_distances, ICP_ITERATIONS)
+            if result.fitness <= 0.0:
                 continue
-            R_om, t_om = T[:3, :3], T[:3, 3]
-            R_out[k], t_out[k] = R_om.T, -(R_om.T @ t_om)
+            R_out[k], t_out[k] = invert_rigid(T[:3, :3], T[:3, 3])
     return R_out, t_out

@@ -92,9 +92,10 @@ def fpfh_descriptors(
     return desc
 
 
-def open3d_cloud(points: np.ndarray, normals: np.ndarray, voxel: float = 0.0) -> Any:
+def open3d_cloud(points: np.ndarray, normals: np.ndarray, voxel: float = 0.0, unit_normals: bool = False) -> Any:
     """An Open3D ``PointCloud`` of (N, 3) points and normals; downsampled to a ``voxel`` grid when
-    > 0, its averaged normals then rescaled to unit length (FPFH and point-to-plane ICP want them)."""
+    > 0, its averaged normals then rescaled to unit length (FPFH and point-to-plane ICP want them).
+    ``unit_normals``: rescale the normals of an un-downsampled cloud too."""
     import open3d as o3d
 
     cloud = o3d.geometry.PointCloud()
@@ -102,6 +103,7 @@ def open3d_cloud(points: np.ndarray, normals: np.ndarray, voxel: float = 0.0) ->
     cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
     if voxel > 0:
         cloud = cloud.voxel_down_sample(float(voxel))
+    if voxel > 0 or unit_normals:
         cloud.normalize_normals()
     return cloud
 

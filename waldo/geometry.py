@@ -96,6 +96,12 @@ def transform_points(R: np.ndarray, t: np.ndarray, points: np.ndarray) -> np.nda
     return points @ np.asarray(R).T + np.asarray(t).reshape(1, 3)
 
 
+def invert_rigid(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse of p' = R p + t: (R^T, -R^T t)."""
+    R_inv = np.asarray(R).T.copy()
+    return R_inv, -(R_inv @ np.asarray(t))
+
+
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """Geodesic angle in degrees between two (3, 3) rotations."""
     cos = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1.0) / 2.0

@@ -296,10 +296,10 @@ class WaldoEstimator:
             raise WaldoError("pipeline.refine_steps must be >= 1")
         if p.pose_ranking == "fit":
             # Eq. 3 on the refined poses: every observed point against the whole model cloud
+            obs_pts, mdl_pts = torch.as_tensor(obs.points), torch.as_tensor(mdl.points)
+
             def fit(R_: torch.Tensor, t_: torch.Tensor) -> torch.Tensor:
-                return eq3_scores(
-                    R_.float().cpu(), t_.float().cpu(), torch.as_tensor(obs.points), torch.as_tensor(mdl.points), tree=prepared.tree
-                )
+                return eq3_scores(R_.float().cpu(), t_.float().cpu(), obs_pts, mdl_pts, tree=prepared.tree)
 
             ranking = fit(R, t)
             if p.refine_guard:  # a hypothesis the dense pass fits worse keeps its coarse pose

@@ -37,12 +37,13 @@ from scipy.spatial import cKDTree
 
 from waldo.descriptors import open3d_cloud, open3d_threads, voxel_fpfh
 from waldo.errors import ObservationError
+from waldo.geometry import invert_rigid
 from waldo.identity_cache import IdentityCache
 from waldo.types import ObjectModel
 
 __all__ = [
     "FPFH_ICP_REGISTRATION", "PRIOR_DIM", "REGISTRATIONS", "RegistrationPrior", "RegistrationSettings", "model_reference",
-    "reference_cloud", "registration_prior", "prior_features", "unit_cloud",
+    "point_to_plane_icp", "reference_cloud", "registration_prior", "prior_features",
 ]
 
 #: Fourier frequencies (cycles per radius) of the coordinate features: 0.25 resolves the object's
@@ -151,18 +152,28 @@ def _model_side(model_points: np.ndarray, model_normals: np.ndarray, settings: R
     return _MODEL_CACHE.get(model_points, lambda: _fpfh_cloud(model_points, model_normals, settings), tag=tag)
 
 
-def unit_cloud(points: np.ndarray, normals: np.ndarray, voxel: float = 0.0) -> object:
-    """An Open3D cloud with unit normals, downsampled to ``voxel`` when > 0."""
-    cloud = open3d_cloud(points, normals, voxel)
-    if voxel <= 0:  # open3d_cloud normalises only what it downsampled
-        cloud.normalize_normals()
-    return cloud
-
-
 def reference_cloud(model_points: np.ndarray, model_normals: np.ndarray) -> object:
-    """The whole reference cloud (``model_reference``'s arrays) as an Open3D cloud, cached by the
-    identity of ``model_points``: the fine ICP's target."""
-    return _REFERENCE_CLOUD_CACHE.get(model_points, lambda: unit_cloud(model_points, model_normals))
+    """The whole reference cloud (``model_reference``'s arrays) as an Open3D cloud with unit normals,
+    cached by the identity of ``model_points``: the fine ICP's target."""
+    return _REFERENCE_CLOUD_CACHE.get(model_points, lambda: open3d_cloud(model_points, model_normals, unit_normals=True))
+
+
+def point_to_plane_icp(
+    source: object, target: object, T: np.ndarray, distances: tuple[float, ...], iterations: int
+) -> tuple[np.ndarray, object]:
+    """Successive point-to-plane ICP stages (one per max correspondence distance) from ``T``
+    (4x4, source -> target): the final transform and the last stage's Open3D result."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    result = None
+    for dist in distances:
+        result = reg.registration_icp(
+            source, target, dist, T, reg.TransformationEstimationPointToPlane(),
+            reg.ICPConvergenceCriteria(max_iteration=iterations),
+        )
+        T = result.transformation
+    return np.asarray(T), result
 
 
 def registration_prior(
@@ -198,7 +209,7 @@ def registration_prior(
         if len(obs_cloud.points) < MIN_VOXELS or len(mdl_cloud.points) < MIN_VOXELS:
             return none
         if s.icp_voxel > 0:  # a finer observed cloud against the whole reference
-            icp_source = unit_cloud(obs_points, obs_normals, s.icp_voxel)
+            icp_source = open3d_cloud(obs_points, obs_normals, s.icp_voxel)
             icp_target = reference_cloud(model_points, model_normals)
         else:
             icp_source, icp_target = obs_cloud, mdl_cloud
@@ -211,22 +222,15 @@ def registration_prior(
                 reg.TransformationEstimationPointToPoint(False), 3, checkers,
                 reg.RANSACConvergenceCriteria(s.ransac_iterations, RANSAC_CONFIDENCE),
             )
-            T = res.transformation
-            for dist in s.icp_distances:
-                icp = reg.registration_icp(
-                    icp_source, icp_target, dist, T, reg.TransformationEstimationPointToPlane(),
-                    reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS),
-                )
-                T = icp.transformation
+            T, icp = point_to_plane_icp(icp_source, icp_target, res.transformation, s.icp_distances, ICP_ITERATIONS)
             score = float(icp.fitness) * max(0.0, 1.0 - float(icp.inlier_rmse) / s.icp_distances[-1])
             if best_T is None or score > best_score:
-                best_T, best_score = np.asarray(T), score
+                best_T, best_score = T, score
     if best_T is None or best_score <= 0.0:
         return none
-    T = best_T  # observation -> model
-    R_om, t_om = T[:3, :3], T[:3, 3]
-    # invert to the pose convention used everywhere: p_obs = R p_model + t
-    return RegistrationPrior(R=R_om.T.copy(), t=-(R_om.T @ t_om), fitness=best_score, found=True)
+    # best_T maps observation -> model; invert to the convention used everywhere: p_obs = R p_model + t
+    R, t = invert_rigid(best_T[:3, :3], best_T[:3, 3])
+    return RegistrationPrior(R=R, t=t, fitness=best_score, found=True)
 
 
 def _fourier(x: np.ndarray) -> np.ndarray:
