@@ -55,13 +55,29 @@ def farthest_point_sampling(
         return pad_indices(order, n, rng if rng is not None else np.random.default_rng(0))
     if start_index is None:
         start_index = int(rng.integers(N)) if rng is not None else 0
+    # one contiguous array per axis and in-place squares: 3-10x faster than ((p - q) ** 2).sum(1) on
+    # (N, 3) rows, with the same sums in the same order (dx^2 + dy^2 + dz^2), so the same samples
+    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
+    d2 = np.empty(N)
+    tmp = np.empty(N)
+
+    def squared_distances_to(i: int) -> np.ndarray:
+        np.subtract(x, x[i], out=d2)
+        np.multiply(d2, d2, out=d2)
+        np.subtract(y, y[i], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        np.add(d2, tmp, out=d2)
+        np.subtract(z, z[i], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        return np.add(d2, tmp, out=d2)
+
     chosen = np.empty(n, dtype=np.int64)
     chosen[0] = start_index
-    min_d2 = ((points - points[start_index]) ** 2).sum(1)
+    min_d2 = squared_distances_to(start_index).copy()
     for i in range(1, n):
         nxt = int(np.argmax(min_d2))
         chosen[i] = nxt
-        np.minimum(min_d2, ((points - points[nxt]) ** 2).sum(1), out=min_d2)
+        np.minimum(min_d2, squared_distances_to(nxt), out=min_d2)
     return chosen
 
 

@@ -102,3 +102,17 @@ def test_farthest_point_sampling_spreads_points():
     idx = farthest_point_sampling(pts, 3, start_index=0)
     assert {500, 501} <= set(idx.tolist())
     assert len(farthest_point_sampling(pts[:2], 5, rng)) == 5
+
+
+def test_farthest_point_sampling_picks_the_farthest_point_every_step():
+    # the definition, step by step: each sample is the point farthest from all earlier ones (ties
+    # broken by the lowest index, as argmax); the fast per-axis loop must give exactly this
+    rng = np.random.default_rng(11)
+    pts = rng.normal(size=(700, 3)).astype(np.float32) * np.float32(0.4)
+    idx = farthest_point_sampling(pts, 90, np.random.default_rng(3))
+    p = pts.astype(np.float64)
+    min_d2 = ((p - p[idx[0]]) ** 2).sum(1)
+    for k in range(1, len(idx)):
+        assert idx[k] == int(np.argmax(min_d2))
+        min_d2 = np.minimum(min_d2, ((p - p[idx[k]]) ** 2).sum(1))
+    assert len(set(idx.tolist())) == 90
