@@ -203,17 +203,27 @@ _PRIOR_REGISTRATION = "fpfh-icp"
 #: that they still differ only in WALDO's extensions (eighth session, waldo/weights/waldo.json
 #: meta.selection: seen-object validation UAR waldo 0.737 -> 0.833, sam6d 0.651 -> 0.807).
 _GUARD = {"pose_ranking": "fit", "refine_guard": True}
+#: The coarse hypothesis budget of both presets (not one of WALDO's extensions, so the same for
+#: both): 3,000 triplets drawn, the 150 with the lowest residual scored by Eq. 3, half of the
+#: defaults (SAM-6D's 6,000 / 300). Ninth session, for latency, chosen on the two validation sets
+#: (waldo/train/README.md, "Ninth session"): waldo with K = 3 scored 0.828 / 0.664 (seen objects /
+#: untextured validation meshes) against 0.833 / 0.655 at K = 4 with the full budget; sam6d 0.822
+#: against 0.820 on seen objects. The dense stage does not draw hypotheses, so the dense phase of
+#: the networks leaves this choice standing.
+_BUDGET = {"hypothesis_samples": 3000, "hypothesis_keep": 150}
 
 
 def _waldo() -> WaldoConfig:
-    # K = 4, N = 1 and the Eq. 3 fit ranking were chosen on a seen-object validation set with the
-    # seventh session's weights (waldo/weights/waldo.json, meta.selection), never on the evaluation
-    # set. Eighth session, with the guard, on 150 seen-object images: 0.833 at K = 4, 0.822 at K = 2,
+    # N = 1 and the Eq. 3 fit ranking were chosen on a seen-object validation set with the seventh
+    # session's weights (waldo/weights/waldo.json, meta.selection), never on the evaluation set.
+    # Eighth session, with the guard, on 150 seen-object images: 0.833 at K = 4, 0.822 at K = 2,
     # 0.831 at K = 8, 0.835 with the prior's own pose as a fifth hypothesis; the prior as above.
+    # Ninth session: K = 3 with the halved budget (above), 0.833 at K = 3 with the full budget.
     return WaldoConfig(
         name="waldo", matcher=_ARCH,
         pipeline=PipelineConfig(
-            hypotheses=4, refine_steps=1, prior_runs=_PRIOR_RUNS, prior_registration=_PRIOR_REGISTRATION, **_GUARD
+            hypotheses=3, refine_steps=1, prior_runs=_PRIOR_RUNS, prior_registration=_PRIOR_REGISTRATION, **_GUARD,
+            **_BUDGET,
         ),
     )
 
@@ -225,7 +235,7 @@ def _sam6d() -> WaldoConfig:
         matcher=dataclasses.replace(_ARCH, token_layout="shared"),
         pipeline=PipelineConfig(
             sampling="uniform", hypotheses=1, refine_steps=1, prior_runs=_PRIOR_RUNS, prior_registration=_PRIOR_REGISTRATION,
-            **_GUARD,
+            **_GUARD, **_BUDGET,
         ),
     )
 

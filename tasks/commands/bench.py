@@ -5,7 +5,7 @@
 
 Prints per-instance medians of every stage (preparation, backbone, coarse, hypotheses, dense
 sampling, dense per refinement step, total) for each method on this machine's CPU, against the
-targets (waldo <= 0.5 s, sam6d <= 0.25 s, peak memory <= 2 GB), and the one-off per-object
+targets (waldo <= 0.35 s, sam6d <= 0.25 s, peak memory <= 2 GB), and the one-off per-object
 template cost separately (``waldo.benchmark``).
 
 With ``--dataset``, every method (any of ``tasks.methods``) runs over the same instances of a

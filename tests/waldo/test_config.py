@@ -9,7 +9,7 @@ from waldo.errors import WaldoError
 
 def test_presets_switch_off_the_extensions_for_sam6d():
     w, s = preset("waldo"), preset("sam6d")
-    assert (w.pipeline.sampling, w.pipeline.hypotheses, w.matcher.token_layout) == ("dynamic", 4, "separate")
+    assert (w.pipeline.sampling, w.pipeline.hypotheses, w.matcher.token_layout) == ("dynamic", 3, "separate")
     # both keep the refinement guard (a hypothesis the dense pass fits worse keeps its coarse pose)
     assert (w.pipeline.pose_ranking, w.pipeline.refine_guard) == (s.pipeline.pose_ranking, s.pipeline.refine_guard) == ("fit", True)
     assert w.pipeline.prior_registration == s.pipeline.prior_registration
@@ -18,6 +18,9 @@ def test_presets_switch_off_the_extensions_for_sam6d():
     assert w.matcher.coarse_points == s.matcher.coarse_points == 196
     # the same registration prior (and its kernel) in both: they differ only in WALDO's extensions
     assert w.matcher.prior_kernel and s.matcher.prior_kernel and w.pipeline.prior_runs == s.pipeline.prior_runs
+    # the same hypothesis budget: it is not one of WALDO's extensions
+    budget = ("hypothesis_samples", "hypothesis_keep", "hypothesis_score_power", "hypothesis_min_sep_deg")
+    assert [getattr(w.pipeline, f) for f in budget] == [getattr(s.pipeline, f) for f in budget]
 
 
 def test_yaml_and_json_round_trip(tmp_path):
