@@ -121,6 +121,10 @@ class PipelineConfig:
     hypothesis_min_sep_t: float = 0.1  # normalised units
     interpolation_k: int = 3  # coarse points used for inverse-distance interpolation
     visibility_floor: float = 0.02  # keeps every point drawable in dynamic sampling
+    # Dynamic sampling draws points with weights visibility ** power: 1 is the paper's sample
+    # "aligned to the probabilities"; > 1 sharpens the draw where the token's probabilities are
+    # informative but flat (waldo/train/README.md, "Tenth session")
+    visibility_power: float = 1.0
     # keep observed points within scale * radius of their median: the visible surface's median sits up
     # to ~0.5 radius off the object centre, so SAM-6D's 1.2 would clip real points of large views
     radius_filter_scale: float = 1.5
@@ -135,6 +139,11 @@ class PipelineConfig:
     # Weighted SVD of the dense stage on the foreground points only ("foreground", SAM-6D) or on
     # every observed point weighted by its best assignment value ("soft"; see pose_from_assignment).
     svd_weights: Literal["foreground", "soft"] = "foreground"
+    # The dense stage's correspondence of an observed point: the assignment-weighted mean of the
+    # model points ("mean", SAM-6D) or the best model point ("argmax"); and how many times the SVD
+    # is solved again on the points within inlier_threshold of the last pose (0: once, as SAM-6D).
+    svd_correspondence: Literal["mean", "argmax"] = "mean"
+    svd_trim_iters: int = 0
     # RANSAC + ICP runs of the registration prior (networks with matcher.registration_prior); the
     # best by ICP score is kept. More runs: a more reliable prior, ~60-80 ms each on this CPU.
     prior_runs: int = 3
@@ -320,6 +329,10 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError("pipeline.refine_guard needs pipeline.pose_ranking='fit' (it compares Eq. 3 fits; unrefined poses have no dense confidence)")
     if p.prior_hypothesis and not m.registration_prior:
         raise WaldoError("pipeline.prior_hypothesis needs matcher.registration_prior (a network that reads the prior)")
+    if p.svd_correspondence not in ("mean", "argmax"):
+        raise WaldoError(f"pipeline.svd_correspondence={p.svd_correspondence!r}; expected 'mean' or 'argmax'")
+    if p.svd_trim_iters < 0:
+        raise WaldoError(f"pipeline.svd_trim_iters={p.svd_trim_iters} must be >= 0")
     if p.svd_weights not in ("foreground", "soft"):
         raise WaldoError(f"pipeline.svd_weights={p.svd_weights!r}; expected 'foreground' or 'soft'")
     if m.token_layout not in ("separate", "shared"):
@@ -330,6 +343,8 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError("matcher.width / dense_width must be divisible by matcher.heads / dense_heads")
     if m.prior_kernel and not m.registration_prior:
         raise WaldoError("matcher.prior_kernel needs matcher.registration_prior (the kernel reads the prior's pose); switch both off together")
+    if not p.visibility_power > 0:
+        raise WaldoError(f"pipeline.visibility_power={p.visibility_power} must be > 0 (1 = sample proportional to visibility)")
     if p.prior_runs < 1:
         raise WaldoError(f"pipeline.prior_runs={p.prior_runs} must be >= 1")
     if p.prior_registration not in REGISTRATIONS:

@@ -143,6 +143,8 @@ def pose_from_assignment(
     pts_m: torch.Tensor,
     inlier_threshold: float = 0.1,
     svd_weights: str = "foreground",
+    correspondence: str = "mean",
+    trim_iters: int = 0,
 ) -> DensePose:
     """Weighted SVD on the soft dense assignment, and a pose confidence.
 
@@ -157,14 +159,25 @@ def pose_from_assignment(
     ``"soft"`` on every observed point weighted by its best assignment value, so a point whose
     mass sits mostly on the token counts little but not nothing. With fewer than 3 foreground
     points (no rotation is determined by them) "foreground" falls back to "soft".
+
+    ``correspondence``: ``"mean"`` (as SAM-6D) takes the assignment-weighted mean of the model
+    points, which a mass spread over a curved patch pulls inside the surface; ``"argmax"`` takes
+    the best model point itself. ``trim_iters``: re-solves on the points whose residual under the
+    last pose is below ``inlier_threshold`` (kept only where at least 3 such points remain), so
+    gross mismatches stop pulling the pose.
     """
     S = dual_softmax(logits)
     rows = S[:, 1:, :]  # (B, No, 1+Nm)
     best = rows.argmax(dim=2)
     fg = best > 0
     corr = rows[:, :, 1:]
-    mass = corr.sum(dim=2, keepdim=True).clamp_min(1e-12)
-    m_hat = (corr / mass) @ pts_m  # (B, No, 3)
+    if correspondence == "mean":
+        mass = corr.sum(dim=2, keepdim=True).clamp_min(1e-12)
+        m_hat = (corr / mass) @ pts_m  # (B, No, 3)
+    elif correspondence == "argmax":
+        m_hat = torch.gather(pts_m, 1, corr.argmax(dim=2)[..., None].expand(-1, -1, 3))
+    else:
+        raise ValueError(f"correspondence={correspondence!r}; expected 'mean' or 'argmax'")
     best_mass = corr.max(dim=2).values
     soft = best_mass + 1e-6
     if svd_weights == "soft":
@@ -179,6 +192,13 @@ def pose_from_assignment(
         raise ValueError(f"svd_weights={svd_weights!r}; expected 'foreground' or 'soft'")
     R, t = weighted_procrustes(m_hat, pts_o, w)
     resid = torch.linalg.norm(m_hat @ R.transpose(1, 2) + t[:, None] - pts_o, dim=-1)
+    for _ in range(trim_iters):
+        inl = resid < inlier_threshold
+        enough = ((w > 1e-6) & inl).sum(dim=1) >= 3
+        R_in, t_in = weighted_procrustes(m_hat, pts_o, w * inl)
+        R = torch.where(enough[:, None, None], R_in, R)
+        t = torch.where(enough[:, None], t_in, t)
+        resid = torch.linalg.norm(m_hat @ R.transpose(1, 2) + t[:, None] - pts_o, dim=-1)
     fg_f = fg.float()
     fg_fraction = fg_f.mean(dim=1)
     inlier_fraction = ((resid < inlier_threshold).float() * fg_f).sum(1) / fg_f.sum(1).clamp_min(1.0)

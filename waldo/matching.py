@@ -231,11 +231,11 @@ def select_dense(
 ) -> np.ndarray:
     """(n,) dense-set indices: farthest-point samples (``sampling="uniform"``) or, with
     ``sampling="dynamic"``, a draw without replacement proportional to visibility (floored so
-    every point stays drawable)."""
+    every point stays drawable) raised to ``pipeline.visibility_power``."""
     p = config.pipeline
     if p.sampling == "uniform" or visibility is None:
         return farthest_point_sampling(points, n, rng)
-    weights = np.maximum(visibility, p.visibility_floor)
+    weights = np.maximum(visibility, p.visibility_floor) ** p.visibility_power
     return sample_without_replacement(weights, n, rng, method=p.sampling_method)
 
 

@@ -289,7 +289,10 @@ class WaldoEstimator:
                 lambda R_cur=R_cur, t_cur=t_cur: dense_logits_under_poses(self.net, dense_o, dense_m, R_cur, t_cur, False, dev),
                 pts_od, pts_md, obs,
             )
-            result = pose_from_assignment(logits.float(), pts_od.float(), pts_md.float(), p.inlier_threshold, p.svd_weights)
+            result = pose_from_assignment(
+                logits.float(), pts_od.float(), pts_md.float(), p.inlier_threshold, p.svd_weights,
+                p.svd_correspondence, p.svd_trim_iters,
+            )
             R, t = result.R, result.t
             timings[f"dense_step_{step + 1}"] = time.perf_counter() - t0
         if result is None:  # unreachable: the config validates refine_steps >= 1

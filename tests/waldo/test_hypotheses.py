@@ -45,3 +45,42 @@ def test_soft_weights_use_rows_whose_arg_max_is_the_token():
     assert out.confidence[0] == 0.0  # no foreground by arg-max: the confidence cannot rank it
     with pytest.raises(ValueError, match="svd_weights"):
         pose_from_assignment(logits, pts_o, pts_m, svd_weights="hard")
+
+
+def test_argmax_correspondences_are_exact_where_a_spread_mass_pulls_the_mean_inside():
+    """The visible half of a sphere, each row's mass shared between its true model point and that
+    point's nearest neighbours: the weighted means lie inside the surface, so the solved
+    translation is pulled off; the arg-max correspondences are exact."""
+    n = 300
+    i = np.arange(n) + 0.5
+    phi, theta = np.arccos(1 - 2 * i / n), np.pi * (1 + 5**0.5) * i  # a Fibonacci sphere
+    sphere = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+    pts_m = torch.as_tensor(sphere, dtype=torch.float32)
+    visible = np.flatnonzero(sphere[:, 2] > 0.0)  # the half facing the camera
+    R, t = torch.eye(3), torch.tensor([0.0, 0.0, 3.0])
+    pts_o = pts_m[visible] @ R.T + t
+    logits = torch.full((1, len(visible) + 1, n + 1), -5.0)
+    near = np.argsort(((sphere[visible, None] - sphere[None]) ** 2).sum(-1), axis=1)[:, 1:7]
+    for row, (j, nbrs) in enumerate(zip(visible, near, strict=True)):
+        logits[0, 1 + row, 1 + j] = 12.0
+        logits[0, 1 + row, 1 + nbrs] = 11.0
+    mean = pose_from_assignment(logits, pts_o[None], pts_m[None], correspondence="mean")
+    hard = pose_from_assignment(logits, pts_o[None], pts_m[None], correspondence="argmax")
+    torch.testing.assert_close(hard.R[0], R, atol=1e-4, rtol=0)
+    torch.testing.assert_close(hard.t[0], t, atol=1e-4, rtol=0)
+    assert float(torch.linalg.norm(mean.t[0] - t)) > 0.01  # the means sit inside the sphere (0.02 of a unit radius)
+    with pytest.raises(ValueError, match="correspondence"):
+        pose_from_assignment(logits, pts_o[None], pts_m[None], correspondence="median")
+
+
+def test_trimmed_resolves_drop_gross_mismatches():
+    """A quarter of the rows matched to wrong, far model points: one solve is pulled off, the
+    re-solves on the inliers of the last pose recover the true pose."""
+    logits, pts_o, pts_m, R, t = _problem(token_rows=0, n=80)
+    wrong = torch.arange(20)
+    logits[0, 1 + wrong, 1:] = -5.0
+    logits[0, 1 + wrong, 1 + (wrong + 40)] = 12.0  # rows 0-19 now match model points 40-59
+    once = pose_from_assignment(logits, pts_o, pts_m, inlier_threshold=0.5)
+    trimmed = pose_from_assignment(logits, pts_o, pts_m, inlier_threshold=0.5, trim_iters=3)
+    err = lambda out: float(torch.linalg.norm(out.R[0] - R) + torch.linalg.norm(out.t[0] - t))  # noqa: E731
+    assert err(trimmed) < 1e-3 < 0.1 < err(once)

@@ -1,10 +1,12 @@
 """The training interface: samples built like inference, every block's logits and indices."""
 
 import numpy as np
+import pytest
 import torch
 
 from tests.waldo.conftest import with_tiny_backbone
 from waldo.config import preset
+from waldo.errors import WaldoError
 from waldo.geometry import nearest_neighbour_labels
 from waldo.matching import build_training_sample, forward_train
 from waldo.model import build_network
@@ -41,3 +43,27 @@ def test_dynamic_dense_sampling_concentrates_on_visible_points():
         idx = select_dense(pts, visibility, 400, preset(name), np.random.default_rng(1))
         assert len(set(idx.tolist())) == 400  # without replacement
         assert low <= visibility[idx].mean() <= high, name
+
+
+def test_visibility_power_sharpens_a_flat_but_informative_draw():
+    """An under-confident token (visible points 0.6, occluded 0.4) barely tilts a draw proportional
+    to visibility; a higher ``pipeline.visibility_power`` puts more of the sample on visible points."""
+    from waldo.matching import select_dense
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, size=(4000, 3))
+    visible = pts[:, 0] > 0.0
+    visibility = np.where(visible, 0.6, 0.4)
+    shares = []
+    for power in (1.0, 4.0, 16.0):
+        cfg = preset("waldo").replace(**{"pipeline.visibility_power": power})
+        idx = select_dense(pts, visibility, 500, cfg, np.random.default_rng(1))
+        assert len(set(idx.tolist())) == 500
+        shares.append(visible[idx].mean())
+    assert shares[0] < shares[1] < shares[2]
+    assert 0.5 < shares[0] < 0.7 and shares[2] > 0.95  # 0.6 : 0.4 -> 0.6^16 : 0.4^16 = 657 : 1
+
+
+def test_visibility_power_must_be_positive():
+    with pytest.raises(WaldoError, match="visibility_power"):
+        preset("waldo").replace(**{"pipeline.visibility_power": 0.0})

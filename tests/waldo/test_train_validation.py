@@ -12,7 +12,7 @@ from waldo.augment import AugmentConfig
 from waldo.model.factory import build_network
 from waldo.train.data import DataConfig, make_batch
 from waldo.train.loop import TrainConfig, read_validation, train, train_step
-from waldo.train.validation import build_validation_set, evaluate, no_information_loss
+from waldo.train.validation import _occlusion_metrics, build_validation_set, evaluate, no_information_loss
 
 
 @pytest.fixture(scope="module")
@@ -37,13 +37,46 @@ def test_validation_set_is_fixed_and_evaluate_reports_every_block(world):
     m2 = evaluate(net, a, cfg, TrainConfig().loss)
     assert m1 == pytest.approx(m2, nan_ok=True)  # deterministic
     for stage in ("coarse", "dense"):
-        for metric in ("corr_acc", "bal_acc", "loss_frac"):
+        for metric in ("corr_acc", "bal_acc", "occ_bal_acc", "occ_auc", "vis_frac", "loss_frac"):
             assert f"{stage}_{metric}" in m1 and f"{stage}_{metric}_se" in m1
             assert f"{stage}_b1_{metric}" in m1
     assert 0.0 <= m1["coarse_corr_acc"] <= 1.0 and 0.0 <= m1["coarse_bal_acc"] <= 1.0
     # an untrained network spreads its mass evenly: above the base-rate level
     assert m1["coarse_loss_frac"] > 1.0
     assert net.training  # evaluate restores the mode
+
+
+def _column_logits(p_occ_logit: np.ndarray) -> torch.Tensor:
+    """(1, 1+No, 1+Nm) logits whose column j puts ``p_occ_logit[j]`` on the token row, 0 elsewhere."""
+    n_obs, n_model = 6, len(p_occ_logit)
+    logits = torch.zeros(1, 1 + n_obs, 1 + n_model)
+    logits[0, 0, 1:] = torch.as_tensor(p_occ_logit, dtype=torch.float32)
+    return logits
+
+
+def test_occlusion_metrics_score_the_token_against_visibility():
+    occluded = np.array([1, 1, 0, 0, 0, 1, 0, 0], dtype=bool)
+    labels = torch.as_tensor(np.where(occluded, 0, 3))[None, None]  # (B=1, S=1, Nm): 0 = occluded
+    variant = torch.zeros(1, dtype=torch.long)
+    # a token that is surer of every occluded point than of every visible one: perfect
+    bal, auc = _occlusion_metrics(_column_logits(np.where(occluded, 5.0, -5.0)), labels, variant)
+    assert bal.item() == pytest.approx(1.0) and auc.item() == pytest.approx(1.0)
+    # the reverse ordering: every occluded point ranked below every visible one
+    bal, auc = _occlusion_metrics(_column_logits(np.where(occluded, -5.0, 5.0)), labels, variant)
+    assert auc.item() == pytest.approx(0.0) and bal.item() == pytest.approx(0.0)
+    # one constant probability carries no information: AUC 0.5 (ties count half), whatever the base rate
+    bal, auc = _occlusion_metrics(_column_logits(np.full(8, 3.0)), labels, variant)
+    assert auc.item() == pytest.approx(0.5) and bal.item() == pytest.approx(0.5)
+    # against a brute-force Mann-Whitney count on random scores
+    rng = np.random.default_rng(0)
+    scores = rng.normal(size=8).round(1)
+    _, auc = _occlusion_metrics(_column_logits(scores), labels, variant)
+    pos, neg = scores[occluded], scores[~occluded]
+    pairs = [(1.0 if a > b else 0.5 if a == b else 0.0) for a in pos for b in neg]
+    assert auc.item() == pytest.approx(np.mean(pairs), abs=1e-6)
+    # every model point visible: nothing to separate
+    bal, auc = _occlusion_metrics(_column_logits(scores), torch.full_like(labels, 2), variant)
+    assert math.isnan(bal.item()) and math.isnan(auc.item())
 
 
 def test_network_overfits_one_fixed_batch(world):

@@ -270,7 +270,8 @@ def read_curves(path: str | Path) -> dict[str, np.ndarray]:
 
 #: The validation diagnostics written per set into validation.csv (and plotted), last block of each stage.
 VALIDATION_COLUMNS: tuple[str, ...] = (
-    "coarse_corr_acc", "coarse_bal_acc", "coarse_loss_frac", "dense_corr_acc", "dense_bal_acc", "dense_loss_frac",
+    "coarse_corr_acc", "coarse_bal_acc", "coarse_occ_auc", "coarse_loss_frac",
+    "dense_corr_acc", "dense_bal_acc", "dense_occ_auc", "dense_loss_frac",
 )
 
 
@@ -350,7 +351,7 @@ def plot_curves(csv_path: str | Path, png_path: str | Path, title: str = "") -> 
             ls = styles.get(name, ":")
             for metric, colour in (
                 ("coarse_corr_acc", "tab:blue"), ("dense_corr_acc", "tab:orange"),
-                ("coarse_bal_acc", "tab:green"), ("coarse_loss_frac", "tab:red"),
+                ("coarse_bal_acc", "tab:green"), ("coarse_occ_auc", "tab:purple"), ("coarse_loss_frac", "tab:red"),
             ):
                 if metric in cols:
                     ax3.plot(cols["step"], cols[metric], ls, color=colour, marker=".", label=f"{name} {metric}")

@@ -12,6 +12,14 @@ block and per stage:
 * ``bal_acc``: balanced foreground/background accuracy of the rows (observed points): the mean
   of the foreground recall (arg-max is a model point) and the background recall (arg-max is the
   token);
+* ``occ_bal_acc`` / ``occ_auc``: how well the occlusion token separates the model points that are
+  occluded (no observed point within the label threshold under the best symmetric variant) from
+  the visible ones: the balanced accuracy of the columns' arg-max (token = occluded), and the
+  area under the ROC curve of the column softmax's token probability, the P(occluded) that drives
+  WALDO's dynamic sampling (0.5 = no information, whatever the share of occluded points);
+* ``vis_frac``: the share of the stage's model points that are visible. The coarse set is a
+  farthest-point sample, so its share is the object's visible fraction; the dense set is drawn as
+  at inference, so the two differ by what dynamic sampling gains (uniform sampling: nothing);
 * ``loss_frac``: the block's loss divided by its no-information level (the loss of a block that
   puts 1/2 on the token and spreads the rest evenly: ``2 ln 2 + (ln No + ln Nm) / 2``;
   ``waldo/train/README.md``, "The token plateau").
@@ -41,9 +49,10 @@ __all__ = ["CORR_THRESHOLD", "METRICS_VERSION", "ValidationSet", "build_validati
 #: 0.1 x diameter in radius-normalised units.
 CORR_THRESHOLD = 0.2
 
-#: Version of the metric definitions (2: ``corr_acc`` leaves the token column out). Rows of an
-#: older version are re-evaluated where a run validates the same step again.
-METRICS_VERSION = 2
+#: Version of the metric definitions (2: ``corr_acc`` leaves the token column out; 3: adds
+#: ``occ_bal_acc``, ``occ_auc`` and ``vis_frac``). Rows of an older version are re-evaluated where a run
+#: validates the same step again.
+METRICS_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -118,7 +127,52 @@ def _per_sample_metrics(
     rec_bg = ((pred == 0) & bg0).sum(1).float() / bg0.sum(1).clamp_min(1).float()
     has_both = fg0.any(1) & bg0.any(1)
     bal = torch.where(has_both, 0.5 * (rec_fg + rec_bg), torch.where(fg0.any(1), rec_fg, rec_bg))
-    return {"loss": loss, "corr_acc": corr, "bal_acc": bal}
+    variant = acc_v.argmax(dim=1)
+    occ_bal, occ_auc = _occlusion_metrics(logits, model_labels, variant)
+    visible = torch.gather(model_labels, 1, variant[:, None, None].expand(-1, 1, model_labels.shape[2]))[:, 0] > 0
+    return {
+        "loss": loss, "corr_acc": corr, "bal_acc": bal, "occ_bal_acc": occ_bal, "occ_auc": occ_auc,
+        "vis_frac": visible.float().mean(1),
+    }
+
+
+def _occlusion_metrics(
+    logits: torch.Tensor, model_labels: torch.Tensor, variant: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B,) balanced accuracy and ROC AUC of the model-side occlusion token, NaN where a sample's
+    model points are all visible or all occluded. ``variant``: (B,) the symmetric variant whose
+    labels count (the one the matches fit best: a symmetric object's visible half depends on it)."""
+    occluded = torch.gather(model_labels, 1, variant[:, None, None].expand(-1, 1, model_labels.shape[2]))[:, 0] == 0
+    visible = ~occluded
+    col_pred_occ = logits[:, :, 1:].argmax(dim=1) == 0  # (B, Nm): the token row wins the column
+    rec_occ = (col_pred_occ & occluded).sum(1).float() / occluded.sum(1).clamp_min(1).float()
+    rec_vis = (~col_pred_occ & visible).sum(1).float() / visible.sum(1).clamp_min(1).float()
+    p_occ = torch.softmax(logits.float(), dim=1)[:, 0, 1:]  # (B, Nm), as waldo.hypotheses.token_probabilities
+    # Mann-Whitney: the probability that an occluded point scores above a visible one (ties count half)
+    ranks = _average_ranks(p_occ)
+    n_occ, n_vis = occluded.sum(1).double(), visible.sum(1).double()
+    u = (ranks.double() * occluded).sum(1) - n_occ * (n_occ + 1) / 2
+    both = (n_occ > 0) & (n_vis > 0)
+    nan = torch.full_like(rec_occ, float("nan"))
+    auc = torch.where(both, (u / (n_occ * n_vis).clamp_min(1)).float(), nan)
+    return torch.where(both, 0.5 * (rec_occ + rec_vis), nan), auc
+
+
+def _average_ranks(x: torch.Tensor) -> torch.Tensor:
+    """(B, N) 1-based ranks along dim 1, ties given their average rank."""
+    sorted_x, order = torch.sort(x, dim=1)
+    n = x.shape[1]
+    pos = torch.arange(1, n + 1, dtype=torch.float64, device=x.device).expand_as(sorted_x)
+    # the first and last position of each run of equal values, by cumulative max / min
+    new_run = torch.ones_like(sorted_x, dtype=torch.bool)
+    new_run[:, 1:] = sorted_x[:, 1:] != sorted_x[:, :-1]
+    start = torch.where(new_run, pos, torch.zeros_like(pos)).cummax(dim=1).values
+    end_run = torch.ones_like(new_run)
+    end_run[:, :-1] = new_run[:, 1:]
+    end = torch.where(end_run, pos, torch.full_like(pos, float(n + 1))).flip(1).cummin(dim=1).values.flip(1)
+    ranks = torch.empty_like(pos)
+    ranks.scatter_(1, order, 0.5 * (start + end))
+    return ranks
 
 
 def _mean_se(x: np.ndarray) -> tuple[float, float]:
@@ -186,7 +240,7 @@ def evaluate(
         result[key], result[key + "_se"] = mean, se
     for stage in ("coarse", "dense"):
         last = max((int(k.split("_")[1][1:]) for k in result if k.startswith(f"{stage}_b")), default=0)
-        for metric in ("corr_acc", "bal_acc", "loss_frac"):
+        for metric in ("corr_acc", "bal_acc", "occ_bal_acc", "occ_auc", "vis_frac", "loss_frac"):
             if last:
                 result[f"{stage}_{metric}"] = result[f"{stage}_b{last}_{metric}"]
                 result[f"{stage}_{metric}_se"] = result[f"{stage}_b{last}_{metric}_se"]
