@@ -10,6 +10,10 @@ from waldo.errors import WaldoError
 def test_presets_switch_off_the_extensions_for_sam6d():
     w, s = preset("waldo"), preset("sam6d")
     assert (w.pipeline.sampling, w.pipeline.hypotheses, w.matcher.token_layout) == ("dynamic", 3, "separate")
+    assert w.pipeline.visibility_power == 8.0  # a sharpened dynamic draw (sam6d samples uniformly)
+    # the same weighted SVD in both
+    svd = ("svd_weights", "svd_correspondence", "svd_trim_iters", "inlier_threshold")
+    assert [getattr(w.pipeline, f) for f in svd] == [getattr(s.pipeline, f) for f in svd]
     # both keep the refinement guard (a hypothesis the dense pass fits worse keeps its coarse pose)
     assert (w.pipeline.pose_ranking, w.pipeline.refine_guard) == (s.pipeline.pose_ranking, s.pipeline.refine_guard) == ("fit", True)
     assert w.pipeline.prior_registration == s.pipeline.prior_registration

@@ -17,9 +17,10 @@ block and per stage:
   the visible ones: the balanced accuracy of the columns' arg-max (token = occluded), and the
   area under the ROC curve of the column softmax's token probability, the P(occluded) that drives
   WALDO's dynamic sampling (0.5 = no information, whatever the share of occluded points);
-* ``vis_frac``: the share of the stage's model points that are visible. The coarse set is a
-  farthest-point sample, so its share is the object's visible fraction; the dense set is drawn as
-  at inference, so the two differ by what dynamic sampling gains (uniform sampling: nothing);
+* ``vis_frac``: the share of the stage's model points that are visible (have an observed point
+  of the stage within the label threshold). The dense set is drawn as at inference, so its share
+  under dynamic sampling against uniform sampling is what dynamic sampling gains. (Coarse and
+  dense shares are not comparable: the stages' observed sets differ in density.)
 * ``loss_frac``: the block's loss divided by its no-information level (the loss of a block that
   puts 1/2 on the token and spreads the rest evenly: ``2 ln 2 + (ln No + ln Nm) / 2``;
   ``waldo/train/README.md``, "The token plateau").
