@@ -229,7 +229,7 @@ def _waldo() -> WaldoConfig:
     # 0.831 at K = 8, 0.835 with the prior's own pose as a fifth hypothesis; the prior as above.
     # Ninth session: K = 3 with the halved budget (above), 0.833 at K = 3 with the full budget.
     # Tenth session: dynamic sampling draws with visibility ** 8 (the coarse token's P(occluded)
-    # ranks the model points well, AUC 0.87 on unseen objects, but is too flat for a draw
+    # ranks the model points well, AUC 0.82 on unseen objects, but is too flat for a draw
     # proportional to it): on the seen-object validation set 0.840 against 0.834 (without the
     # guard 0.815 against 0.802); on the untextured validation meshes see waldo.json meta.selection_meshes.
     return WaldoConfig(
