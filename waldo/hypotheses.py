@@ -190,15 +190,18 @@ def pose_from_assignment(
             w = torch.where(few[:, None], soft, w)
     else:
         raise ValueError(f"svd_weights={svd_weights!r}; expected 'foreground' or 'soft'")
+    def residuals(R_: torch.Tensor, t_: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.norm(m_hat @ R_.transpose(1, 2) + t_[:, None] - pts_o, dim=-1)
+
     R, t = weighted_procrustes(m_hat, pts_o, w)
-    resid = torch.linalg.norm(m_hat @ R.transpose(1, 2) + t[:, None] - pts_o, dim=-1)
+    resid = residuals(R, t)
     for _ in range(trim_iters):
         inl = resid < inlier_threshold
         enough = ((w > 1e-6) & inl).sum(dim=1) >= 3
         R_in, t_in = weighted_procrustes(m_hat, pts_o, w * inl)
         R = torch.where(enough[:, None, None], R_in, R)
         t = torch.where(enough[:, None], t_in, t)
-        resid = torch.linalg.norm(m_hat @ R.transpose(1, 2) + t[:, None] - pts_o, dim=-1)
+        resid = residuals(R, t)
     fg_f = fg.float()
     fg_fraction = fg_f.mean(dim=1)
     inlier_fraction = ((resid < inlier_threshold).float() * fg_f).sum(1) / fg_f.sum(1).clamp_min(1.0)

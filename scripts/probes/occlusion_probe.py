@@ -7,7 +7,6 @@ PYTHONPATH=scripts/probes python scripts/probes/occlusion_probe.py SIZE CKPT [CK
   e.g. 100 waldo/weights/waldo.pt waldo/weights/sam6d.pt pipeline.visibility_power=4
 The validation sets (the training command's, seeds 900001 / 900002, built with the waldo preset)
 are pickled under runs/probe/ (several minutes each, once)."""
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -15,7 +14,7 @@ import torch
 import yaml
 from valsets import cached_validation_sets
 
-from waldo.checkpoint import load_checkpoint
+from waldo.checkpoint import load_checkpoint, with_architecture_of
 from waldo.config import preset
 from waldo.train.loss import LossConfig
 from waldo.train.validation import evaluate
@@ -28,9 +27,10 @@ sets = cached_validation_sets(f"waldo_{size}_fpfh-icp", size, preset("waldo").re
 keys = ("occ_auc", "occ_bal_acc", "vis_frac", "corr_acc", "bal_acc", "loss_frac")
 for path in paths:
     net, cfg, _ = load_checkpoint(path)
-    # the shipped presets' inference switches (a checkpoint stores the config of its run's start)
+    # the shipped presets' inference switches on the checkpoint's architecture, as the estimator
+    # combines them (a checkpoint stores the config of its run's start)
     if cfg.name in ("waldo", "sam6d"):
-        cfg = dataclasses.replace(preset(cfg.name), backbone=cfg.backbone, matcher=cfg.matcher)
+        cfg = with_architecture_of(preset(cfg.name), cfg)
     cfg = cfg.replace(**overrides)
     net.eval()
     for vset in sets:

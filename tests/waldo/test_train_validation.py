@@ -56,26 +56,25 @@ def _column_logits(p_occ_logit: np.ndarray) -> torch.Tensor:
 
 def test_occlusion_metrics_score_the_token_against_visibility():
     occluded = np.array([1, 1, 0, 0, 0, 1, 0, 0], dtype=bool)
-    labels = torch.as_tensor(np.where(occluded, 0, 3))[None, None]  # (B=1, S=1, Nm): 0 = occluded
-    variant = torch.zeros(1, dtype=torch.long)
+    occ_mask = torch.as_tensor(occluded)[None]  # (B=1, Nm)
     # a token that is surer of every occluded point than of every visible one: perfect
-    bal, auc = _occlusion_metrics(_column_logits(np.where(occluded, 5.0, -5.0)), labels, variant)
+    bal, auc = _occlusion_metrics(_column_logits(np.where(occluded, 5.0, -5.0)), occ_mask)
     assert bal.item() == pytest.approx(1.0) and auc.item() == pytest.approx(1.0)
     # the reverse ordering: every occluded point ranked below every visible one
-    bal, auc = _occlusion_metrics(_column_logits(np.where(occluded, -5.0, 5.0)), labels, variant)
+    bal, auc = _occlusion_metrics(_column_logits(np.where(occluded, -5.0, 5.0)), occ_mask)
     assert auc.item() == pytest.approx(0.0) and bal.item() == pytest.approx(0.0)
     # one constant probability carries no information: AUC 0.5 (ties count half), whatever the base rate
-    bal, auc = _occlusion_metrics(_column_logits(np.full(8, 3.0)), labels, variant)
+    bal, auc = _occlusion_metrics(_column_logits(np.full(8, 3.0)), occ_mask)
     assert auc.item() == pytest.approx(0.5) and bal.item() == pytest.approx(0.5)
     # against a brute-force Mann-Whitney count on random scores
     rng = np.random.default_rng(0)
     scores = rng.normal(size=8).round(1)
-    _, auc = _occlusion_metrics(_column_logits(scores), labels, variant)
+    _, auc = _occlusion_metrics(_column_logits(scores), occ_mask)
     pos, neg = scores[occluded], scores[~occluded]
     pairs = [(1.0 if a > b else 0.5 if a == b else 0.0) for a in pos for b in neg]
     assert auc.item() == pytest.approx(np.mean(pairs), abs=1e-6)
     # every model point visible: nothing to separate
-    bal, auc = _occlusion_metrics(_column_logits(scores), torch.full_like(labels, 2), variant)
+    bal, auc = _occlusion_metrics(_column_logits(scores), torch.zeros_like(occ_mask))
     assert math.isnan(bal.item()) and math.isnan(auc.item())
 
 

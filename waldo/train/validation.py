@@ -41,6 +41,7 @@ import torch
 from waldo.augment import AugmentConfig
 from waldo.config import WaldoConfig
 from waldo.errors import ConfigError
+from waldo.hypotheses import token_probabilities
 from waldo.matching import TrainingSample, forward_train
 from waldo.train.data import DataConfig, TrainingWorld, make_batch
 from waldo.train.loss import LossConfig, correspondence_labels, matching_loss
@@ -128,27 +129,25 @@ def _per_sample_metrics(
     rec_bg = ((pred == 0) & bg0).sum(1).float() / bg0.sum(1).clamp_min(1).float()
     has_both = fg0.any(1) & bg0.any(1)
     bal = torch.where(has_both, 0.5 * (rec_fg + rec_bg), torch.where(fg0.any(1), rec_fg, rec_bg))
+    # the model points' labels under the symmetric variant the matches fit best (a symmetric
+    # object's visible half depends on the variant)
     variant = acc_v.argmax(dim=1)
-    occ_bal, occ_auc = _occlusion_metrics(logits, model_labels, variant)
     visible = torch.gather(model_labels, 1, variant[:, None, None].expand(-1, 1, model_labels.shape[2]))[:, 0] > 0
+    occ_bal, occ_auc = _occlusion_metrics(logits, ~visible)
     return {
         "loss": loss, "corr_acc": corr, "bal_acc": bal, "occ_bal_acc": occ_bal, "occ_auc": occ_auc,
         "vis_frac": visible.float().mean(1),
     }
 
 
-def _occlusion_metrics(
-    logits: torch.Tensor, model_labels: torch.Tensor, variant: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B,) balanced accuracy and ROC AUC of the model-side occlusion token, NaN where a sample's
-    model points are all visible or all occluded. ``variant``: (B,) the symmetric variant whose
-    labels count (the one the matches fit best: a symmetric object's visible half depends on it)."""
-    occluded = torch.gather(model_labels, 1, variant[:, None, None].expand(-1, 1, model_labels.shape[2]))[:, 0] == 0
+def _occlusion_metrics(logits: torch.Tensor, occluded: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B,) balanced accuracy and ROC AUC of the model-side occlusion token against ``occluded``
+    (B, Nm) bool, NaN where a sample's model points are all visible or all occluded."""
     visible = ~occluded
     col_pred_occ = logits[:, :, 1:].argmax(dim=1) == 0  # (B, Nm): the token row wins the column
     rec_occ = (col_pred_occ & occluded).sum(1).float() / occluded.sum(1).clamp_min(1).float()
     rec_vis = (~col_pred_occ & visible).sum(1).float() / visible.sum(1).clamp_min(1).float()
-    p_occ = torch.softmax(logits.float(), dim=1)[:, 0, 1:]  # (B, Nm), as waldo.hypotheses.token_probabilities
+    _, p_occ = token_probabilities(logits.float())  # (B, Nm): the P(occluded) dynamic sampling reads
     # Mann-Whitney: the probability that an occluded point scores above a visible one (ties count half)
     ranks = _average_ranks(p_occ)
     n_occ, n_vis = occluded.sum(1).double(), visible.sum(1).double()
