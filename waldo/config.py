@@ -155,6 +155,20 @@ class PipelineConfig:
     # The prior's own (ICP-refined) pose joins the K coarse hypotheses as one more (networks with
     # matcher.registration_prior): the dense stage refines it like the others and the ranking decides.
     prior_hypothesis: bool = False
+    # A second coarse pass with the registration prior withheld (networks with
+    # matcher.registration_prior; without one, or when the prior fails, the one pass is already
+    # prior-free and this does nothing): the network's own assignment, read as for an observation whose
+    # prior failed. Each pass draws K hypotheses and the K of the 2K that fit the observed cloud best
+    # (Eq. 3 against the whole model cloud) go on to the dense stage. The prior-guided pass's
+    # hypotheses all sit near the prior's pose, so when the prior is wrong every candidate is
+    # (waldo/train/README.md, "Eleventh session").
+    prior_free_pass: bool = False
+    # The score of a pose wherever poses are compared (pooling the two coarse passes, the guard,
+    # the "fit" ranking): "eq3" (Eq. 3 over every observed point against the whole model cloud) or
+    # "eq3_depth" (Eq. 3 x the squared share of the posed model's seeable surface that agrees with
+    # the depth map, waldo.verification: a pose that puts surface where the camera saw through
+    # empty space loses; occluded surface counts for nothing either way).
+    fit_score: Literal["eq3", "eq3_depth"] = "eq3"
     # The refinement guard (needs the "fit" ranking): a hypothesis keeps its pose from before the
     # dense pass when that pass worsens its Eq. 3 fit, so a dense stage that moves a good pose off
     # the surface cannot make it worse (still K estimates, one per hypothesis).
@@ -212,6 +226,15 @@ _PRIOR_REGISTRATION = "fpfh-icp"
 #: that they still differ only in WALDO's extensions (eighth session, waldo/weights/waldo.json
 #: meta.selection: seen-object validation UAR waldo 0.737 -> 0.833, sam6d 0.651 -> 0.807).
 _GUARD = {"pose_ranking": "fit", "refine_guard": True}
+#: Both presets pool the hypotheses of a second, prior-free coarse pass and compare poses by Eq. 3
+#: times the squared depth consistency (``prior_free_pass``, ``fit_score``; not in either paper, the
+#: same for both). Eleventh session (waldo/train/README.md): with the guard, each preset's final pose
+#: was within 1 point of the best of its candidates, all of them near the shared prior's pose; the
+#: network's own (prior-free) hypotheses hold the right pose where the prior's are wrong, and the depth
+#: check picks them. Chosen on the two validation sets (tenth-session weights): seen objects waldo
+#: 0.840 -> 0.877, sam6d 0.840 -> 0.866; untextured validation meshes waldo 0.668 -> 0.718, sam6d
+#: 0.658 -> 0.668. Either switch alone: waldo 0.695 / 0.668, sam6d - / 0.657 on the meshes.
+_CANDIDATES = {"prior_free_pass": True, "fit_score": "eq3_depth"}
 #: The coarse hypothesis budget of both presets (not one of WALDO's extensions, so the same for
 #: both): 3,000 triplets drawn, the 150 with the lowest residual scored by Eq. 3, half of the
 #: defaults (SAM-6D's 6,000 / 300). Ninth session, for latency, chosen on the two validation sets
@@ -236,7 +259,7 @@ def _waldo() -> WaldoConfig:
         name="waldo", matcher=_ARCH,
         pipeline=PipelineConfig(
             hypotheses=3, refine_steps=1, prior_runs=_PRIOR_RUNS, prior_registration=_PRIOR_REGISTRATION, **_GUARD,
-            **_BUDGET, visibility_power=8.0,
+            **_BUDGET, **_CANDIDATES, visibility_power=8.0,
         ),
     )
 
@@ -248,7 +271,7 @@ def _sam6d() -> WaldoConfig:
         matcher=dataclasses.replace(_ARCH, token_layout="shared"),
         pipeline=PipelineConfig(
             sampling="uniform", hypotheses=1, refine_steps=1, prior_runs=_PRIOR_RUNS, prior_registration=_PRIOR_REGISTRATION,
-            **_GUARD, **_BUDGET,
+            **_GUARD, **_BUDGET, **_CANDIDATES,
         ),
     )
 
@@ -335,6 +358,8 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError("pipeline.prior_hypothesis needs matcher.registration_prior (a network that reads the prior)")
     if p.svd_correspondence not in ("mean", "argmax"):
         raise WaldoError(f"pipeline.svd_correspondence={p.svd_correspondence!r}; expected 'mean' or 'argmax'")
+    if p.fit_score not in ("eq3", "eq3_depth"):
+        raise WaldoError(f"pipeline.fit_score={p.fit_score!r}; expected 'eq3' or 'eq3_depth'")
     if p.svd_trim_iters < 0:
         raise WaldoError(f"pipeline.svd_trim_iters={p.svd_trim_iters} must be >= 0")
     if p.svd_weights not in ("foreground", "soft"):

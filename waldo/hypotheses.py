@@ -7,6 +7,7 @@ All points here are in normalised units (mm / object radius); poses map model po
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,7 +17,7 @@ from scipy.spatial import cKDTree
 from waldo.geometry import weighted_procrustes
 from waldo.model.layers import dual_softmax
 
-__all__ = ["Hypotheses", "token_probabilities", "coarse_hypotheses", "eq3_scores", "DensePose", "pose_from_assignment"]
+__all__ = ["Hypotheses", "token_probabilities", "best_fitting", "coarse_hypotheses", "eq3_scores", "DensePose", "pose_from_assignment"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,26 @@ def eq3_scores(
     d, _ = tree.query(in_model.double().numpy(), k=1)
     d = torch.as_tensor(d, dtype=R.dtype).view(len(R), -1)
     return pts_o.shape[0] / d.sum(dim=1).clamp_min(1e-9)
+
+
+def best_fitting(
+    sets: list[Hypotheses], k: int, fit: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+) -> tuple[Hypotheses, torch.Tensor]:
+    """The ``k`` hypotheses of ``sets`` (pooled) with the highest ``fit(R, t)`` (H,), best first,
+    and their fits.
+
+    Hypotheses drawn from different assignments need one scale to be compared on, which their
+    own scores (Eq. 3 over each assignment's foreground coarse points) are not: the pipeline
+    passes Eq. 3 over every observed point against the whole model cloud (``eq3_scores``).
+    """
+    if k < 1 or not sets:
+        raise ValueError(f"best_fitting: need k >= 1 and at least one hypothesis set (k={k}, {len(sets)} sets)")
+    R = torch.cat([h.R for h in sets])
+    t = torch.cat([h.t for h in sets])
+    scores = torch.cat([h.scores for h in sets])
+    fits = fit(R, t)
+    order = torch.argsort(fits, descending=True, stable=True)[:k]
+    return Hypotheses(R=R[order], t=t[order], scores=scores[order]), fits[order]
 
 
 def coarse_hypotheses(

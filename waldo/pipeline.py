@@ -31,7 +31,7 @@ from waldo.checkpoint import default_weights_path, load_checkpoint
 from waldo.config import PRESET_WEIGHTS, WaldoConfig, preset
 from waldo.depth_refinement import icp_refine
 from waldo.errors import WaldoError, WeightsError
-from waldo.hypotheses import Hypotheses, coarse_hypotheses, eq3_scores, pose_from_assignment
+from waldo.hypotheses import Hypotheses, best_fitting, coarse_hypotheses, eq3_scores, pose_from_assignment
 from waldo.matching import (
     DenseSet,
     ModelCloud,
@@ -51,9 +51,10 @@ from waldo.matching import (
 from waldo.model.factory import build_network
 from waldo.model.network import WaldoNet
 from waldo.observation import process_observation
-from waldo.prior import model_reference
+from waldo.prior import RegistrationPrior, model_reference
 from waldo.sampling import farthest_point_sampling
 from waldo.types import EstimateDiagnostics, NoEstimate, ObjectModel, Observation, PoseEstimate
+from waldo.verification import consistency_tolerance_mm, depth_consistency
 
 __all__ = ["AssignmentOverride", "AssignmentQuery", "PreparedModel", "WaldoEstimator", "resolve_network"]
 
@@ -230,35 +231,73 @@ class WaldoEstimator:
         mdl_ci = prepared.coarse_idx
         pts_oc = torch.as_tensor(obs.points[obs_ci], device=dev)
         pts_mc = torch.as_tensor(mdl.points[mdl_ci], device=dev)
-        prior_feats = coarse_prior_features(prior, obs.points, mdl.points, obs_ci, mdl_ci, prepared.tree)
-        prior_o, prior_m = (None, None) if prior_feats is None else (torch.as_tensor(f, device=dev)[None] for f in prior_feats)
+        obs_nrm_c = torch.as_tensor(obs.normals[obs_ci], device=dev)[None]
+        mdl_nrm_c = torch.as_tensor(mdl.normals[mdl_ci], device=dev)[None]
+        geo_o: list[torch.Tensor] = []  # the observed side's geometric embedding, shared by both coarse passes
+
+        obs_pts_t, mdl_pts_t = torch.as_tensor(obs.points), torch.as_tensor(mdl.points)
+        tolerance_mm = consistency_tolerance_mm(model.diameter_mm)
+
+        def fit(R_: torch.Tensor, t_: torch.Tensor) -> torch.Tensor:
+            """Eq. 3 on every observed point against the whole model cloud; with fit_score
+            "eq3_depth", times the squared depth consistency (waldo.verification)."""
+            R_c, t_c = R_.float().cpu(), t_.float().cpu()
+            score = eq3_scores(R_c, t_c, obs_pts_t, mdl_pts_t, tree=prepared.tree)
+            if p.fit_score == "eq3_depth":
+                consistency = depth_consistency(
+                    R_c.double().numpy(), t_c.double().numpy() * obs.radius_mm + obs.centroid_mm,
+                    mdl.points.astype(np.float64) * mdl.radius_mm, mdl.normals,
+                    observation.depth_m, observation.K, observation.mask, tolerance_mm,
+                )
+                score = score * torch.as_tensor(consistency, dtype=score.dtype) ** 2
+            return score
+
+        def coarse_pass(prior_: RegistrationPrior | None) -> torch.Tensor:
+            feats = coarse_prior_features(prior_, obs.points, mdl.points, obs_ci, mdl_ci, prepared.tree)
+            prior_o, prior_m = (None, None) if feats is None else (torch.as_tensor(f, device=dev)[None] for f in feats)
+            if not geo_o and self.assignment_override is None:
+                with torch.inference_mode():
+                    geo_o.append(self.net.coarse_geometry(pts_oc[None], obs_nrm_c))
+            return self._logits(
+                "coarse",
+                lambda: self.net.coarse_logits(
+                    emb_o[:, obs_ci], pts_oc[None], obs_nrm_c, prepared.emb[:, mdl_ci], pts_mc[None], mdl_nrm_c,
+                    all_blocks=False, geo_m=prepared.coarse_geo, prior_o=prior_o, prior_m=prior_m,
+                    prior_pose=prior_pose_tensors([prior_], dev) if cfg.matcher.prior_kernel else None,
+                    geo_o=geo_o[0] if geo_o else None,
+                ),
+                pts_oc[None], pts_mc[None], obs,
+            )[0]
+
+        def draw(logits: torch.Tensor) -> Hypotheses:
+            return coarse_hypotheses(
+                logits.float().cpu(), pts_oc.cpu(), pts_mc.cpu(), p.hypotheses, gen,
+                n_samples=p.hypothesis_samples, n_keep=p.hypothesis_keep, power=p.hypothesis_score_power,
+                min_sep_deg=p.hypothesis_min_sep_deg, min_sep_t=p.hypothesis_min_sep_t, fg_threshold=p.outlier_mask_prob,
+            )
+
         t0 = time.perf_counter()
-        coarse = self._logits(
-            "coarse",
-            lambda: self.net.coarse_logits(
-                emb_o[:, obs_ci], pts_oc[None], torch.as_tensor(obs.normals[obs_ci], device=dev)[None],
-                prepared.emb[:, mdl_ci], pts_mc[None], torch.as_tensor(mdl.normals[mdl_ci], device=dev)[None],
-                all_blocks=False, geo_m=prepared.coarse_geo, prior_o=prior_o, prior_m=prior_m,
-                prior_pose=prior_pose_tensors([prior], dev) if cfg.matcher.prior_kernel else None,
-            ),
-            pts_oc[None], pts_mc[None], obs,
-        )[0]
+        coarse = coarse_pass(prior)
         timings["coarse"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        hyp = coarse_hypotheses(
-            coarse.float().cpu(), pts_oc.cpu(), pts_mc.cpu(), p.hypotheses, gen,
-            n_samples=p.hypothesis_samples, n_keep=p.hypothesis_keep, power=p.hypothesis_score_power,
-            min_sep_deg=p.hypothesis_min_sep_deg, min_sep_t=p.hypothesis_min_sep_t, fg_threshold=p.outlier_mask_prob,
-        )
+        hyp = draw(coarse)
+        coarse_fit = None  # the hypotheses' fit scores, when pooling computed them
+        if p.prior_free_pass and prior is not None and prior.found:
+            t1 = time.perf_counter()
+            withheld = RegistrationPrior(R=np.eye(3), t=np.zeros(3), fitness=0.0, found=False)
+            coarse_free = coarse_pass(withheld)
+            timings["coarse_prior_free"] = time.perf_counter() - t1
+            hyp, coarse_fit = best_fitting([hyp, draw(coarse_free)], p.hypotheses, fit)
         if p.prior_hypothesis and prior is not None and prior.found:
+            coarse_fit = None
             hyp = Hypotheses(
                 R=torch.cat([hyp.R, torch.as_tensor(prior.R, dtype=hyp.R.dtype)[None]]),
                 t=torch.cat([hyp.t, torch.as_tensor(prior.t, dtype=hyp.t.dtype)[None]]),
                 scores=torch.cat([hyp.scores, hyp.scores.new_zeros(1)]),
             )
-        timings["hypotheses"] = time.perf_counter() - t0
+        timings["hypotheses"] = time.perf_counter() - t0 - timings.get("coarse_prior_free", 0.0)
 
         t0 = time.perf_counter()
         vis_o = vis_m = None
@@ -297,16 +336,10 @@ class WaldoEstimator:
             timings[f"dense_step_{step + 1}"] = time.perf_counter() - t0
         if result is None:  # unreachable: the config validates refine_steps >= 1
             raise WaldoError("pipeline.refine_steps must be >= 1")
-        if p.pose_ranking == "fit":
-            # Eq. 3 on the refined poses: every observed point against the whole model cloud
-            obs_pts, mdl_pts = torch.as_tensor(obs.points), torch.as_tensor(mdl.points)
-
-            def fit(R_: torch.Tensor, t_: torch.Tensor) -> torch.Tensor:
-                return eq3_scores(R_.float().cpu(), t_.float().cpu(), obs_pts, mdl_pts, tree=prepared.tree)
-
+        if p.pose_ranking == "fit":  # Eq. 3 (fit_score) on the refined poses
             ranking = fit(R, t)
             if p.refine_guard:  # a hypothesis the dense pass fits worse keeps its coarse pose
-                before = fit(hyp.R, hyp.t)
+                before = fit(hyp.R, hyp.t) if coarse_fit is None else coarse_fit
                 worse = before > ranking
                 R = torch.where(worse.to(R.device)[:, None, None], hyp.R.to(R), R)
                 t = torch.where(worse.to(t.device)[:, None], hyp.t.to(t), t)

@@ -17,6 +17,8 @@ def test_presets_switch_off_the_extensions_for_sam6d():
     # both keep the refinement guard (a hypothesis the dense pass fits worse keeps its coarse pose)
     assert (w.pipeline.pose_ranking, w.pipeline.refine_guard) == (s.pipeline.pose_ranking, s.pipeline.refine_guard) == ("fit", True)
     assert w.pipeline.prior_registration == s.pipeline.prior_registration
+    # and the same candidates: a prior-free second coarse pass pooled, poses compared with the depth check
+    assert (w.pipeline.prior_free_pass, w.pipeline.fit_score) == (s.pipeline.prior_free_pass, s.pipeline.fit_score) == (True, "eq3_depth")
     assert (s.pipeline.sampling, s.pipeline.hypotheses, s.pipeline.refine_steps, s.matcher.token_layout) == (
         "uniform", 1, 1, "shared")
     assert w.matcher.coarse_points == s.matcher.coarse_points == 196

@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from waldo.hypotheses import pose_from_assignment
+from waldo.hypotheses import Hypotheses, best_fitting, eq3_scores, pose_from_assignment
 
 
 def _problem(token_rows: int, n: int = 64, seed: int = 0):
@@ -84,3 +84,32 @@ def test_trimmed_resolves_drop_gross_mismatches():
     trimmed = pose_from_assignment(logits, pts_o, pts_m, inlier_threshold=0.5, trim_iters=3)
     err = lambda out: float(torch.linalg.norm(out.R[0] - R) + torch.linalg.norm(out.t[0] - t))  # noqa: E731
     assert err(trimmed) < 1e-3 < 0.1 < err(once)
+
+
+def _hyps(rotvecs_deg, t):
+    R = torch.as_tensor(Rotation.from_rotvec(np.asarray(rotvecs_deg, dtype=np.float64), degrees=True).as_matrix(), dtype=torch.float32)
+    return Hypotheses(R=R, t=torch.as_tensor(np.asarray(t), dtype=torch.float32), scores=torch.arange(len(R), dtype=torch.float32))
+
+
+def test_best_fitting_keeps_the_k_poses_that_fit_best_across_the_pooled_sets():
+    rng = np.random.default_rng(0)
+    model = torch.as_tensor(rng.uniform(-1, 1, (500, 3)) * [1.0, 0.6, 0.3], dtype=torch.float32)
+    R_gt = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    t_gt = np.array([0.1, -0.2, 0.05])
+    observed = torch.as_tensor(model.numpy()[:200] @ R_gt.T + t_gt, dtype=torch.float32)
+    gt_rotvec = np.degrees(Rotation.from_matrix(R_gt).as_rotvec())
+    # set a: poses off by 40 and 20 degrees; set b: the true pose and one off by 60
+    off = lambda deg: gt_rotvec + np.array([deg, 0.0, 0.0])  # noqa: E731
+    a = _hyps([off(40), off(20)], [t_gt, t_gt])
+    b = _hyps([gt_rotvec, off(60)], [t_gt, t_gt])
+    def fit(R, t):
+        return eq3_scores(R, t, observed, model)
+
+    best, fits = best_fitting([a, b], 2, fit)
+    assert torch.allclose(fits, eq3_scores(best.R, best.t, observed, model))
+    assert torch.allclose(best.R[0], b.R[0]) and torch.allclose(best.R[1], a.R[1])  # true, then 20 degrees off
+    assert fits[0] > fits[1]
+    assert best.scores.tolist() == [0.0, 1.0]  # each keeps its own set's score
+    assert len(best_fitting([a, b], 9, fit)[0].R) == 4  # k beyond the pool keeps every pose
+    with pytest.raises(ValueError, match="k >= 1"):
+        best_fitting([a], 0, fit)

@@ -44,6 +44,7 @@ def true_correspondence_oracle(R_gt, t_gt_mm, threshold=0.15):
         ("waldo", {"pipeline.hypotheses": 2, "pipeline.sampling_method": "alias"}),
         ("waldo", {"pipeline.hypotheses": 2, "pipeline.pose_ranking": "confidence", "pipeline.refine_guard": False}),
         ("waldo", {"pipeline.hypotheses": 2, "pipeline.pose_ranking": "fit"}),
+        ("waldo", {"pipeline.hypotheses": 2, "pipeline.fit_score": "eq3_depth", "pipeline.prior_free_pass": True}),
         ("sam6d", {}),  # uniform (farthest-point) dense sampling, one hypothesis
     ],
 )
@@ -139,7 +140,7 @@ def test_last_diagnostics_expose_points_background_probabilities_and_hypotheses(
 def test_fit_ranking_orders_estimates_by_eq3_on_the_refined_poses(box_scene):
     from scipy.spatial import cKDTree
 
-    cfg = with_tiny_backbone(preset("waldo").replace(**{"pipeline.pose_ranking": "fit", "pipeline.hypotheses": 4}))
+    cfg = with_tiny_backbone(preset("waldo").replace(**{"pipeline.pose_ranking": "fit", "pipeline.hypotheses": 4, "pipeline.fit_score": "eq3"}))
     est = WaldoEstimator(cfg, weights="random", seed=5)
     result = est.estimate(box_scene.observation, box_scene.model)
     scores = [e.score for e in result]
@@ -192,3 +193,56 @@ def test_prior_hypothesis_and_refine_guard_are_validated():
         preset("waldo").replace(**{"pipeline.pose_ranking": "confidence"})
     with pytest.raises(WaldoError, match="prior_hypothesis"):
         preset("waldo").replace(**{"pipeline.prior_hypothesis": True, "matcher.registration_prior": False, "matcher.prior_kernel": False})
+
+
+def _fit(points_mm, R, t_mm, obs_mm, radius_mm):
+    d, _ = cKDTree(points_mm @ R.T + t_mm).query(obs_mm)
+    return 1.0 / np.mean(d / radius_mm)
+
+
+def test_the_prior_free_pass_pools_hypotheses_that_fit_at_least_as_well(box_scene):
+    cfg = with_tiny_backbone(preset("waldo").replace(**{"pipeline.hypotheses": 2, "pipeline.prior_free_pass": False, "pipeline.fit_score": "eq3"}))
+    est = WaldoEstimator(cfg, weights="random", seed=3)
+    est.estimate(box_scene.observation, box_scene.model)
+    plain = est.last_diagnostics.hypotheses
+    pooled_est = WaldoEstimator(cfg.replace(**{"pipeline.prior_free_pass": True}), weights="random", seed=3)
+    result = pooled_est.estimate(box_scene.observation, box_scene.model)
+    pooled = pooled_est.last_diagnostics.hypotheses
+    assert len(result) == len(pooled) == 2 and "coarse_prior_free" in result[0].timings_s
+    assert "coarse_prior_free" not in est.estimate(box_scene.observation, box_scene.model)[0].timings_s
+    cloud = next(iter(est._models.values())).cloud
+    pts_mm, obs_mm = cloud.points * cloud.radius_mm, est.last_diagnostics.obs_points_cam_mm
+    fits_plain = [_fit(pts_mm, R, t, obs_mm, cloud.radius_mm) for R, t in plain]
+    fits_pooled = [_fit(pts_mm, R, t, obs_mm, cloud.radius_mm) for R, t in pooled]
+    # the pool holds the prior-guided pass's hypotheses, so its best K fit at least as well, best first
+    assert fits_pooled == sorted(fits_pooled, reverse=True)
+    assert all(p >= q - 1e-6 for p, q in zip(fits_pooled, sorted(fits_plain, reverse=True), strict=True))
+    # and the same seed gives the same estimate
+    again = WaldoEstimator(cfg.replace(**{"pipeline.prior_free_pass": True}), weights="random", seed=3)
+    assert np.allclose(again.estimate(box_scene.observation, box_scene.model)[0].R_cam_obj, result[0].R_cam_obj)
+
+
+def test_the_prior_free_pass_does_nothing_for_a_network_without_a_prior(box_scene):
+    changes = {"pipeline.hypotheses": 2, "matcher.registration_prior": False, "matcher.prior_kernel": False}
+    cfg = with_tiny_backbone(preset("waldo").replace(**changes))
+    with_pass = WaldoEstimator(cfg, weights="random", seed=3).estimate(box_scene.observation, box_scene.model)
+    plain = WaldoEstimator(cfg.replace(**{"pipeline.prior_free_pass": False}), weights="random", seed=3)
+    without = plain.estimate(box_scene.observation, box_scene.model)
+    assert "coarse_prior_free" not in with_pass[0].timings_s
+    assert all(np.allclose(a.R_cam_obj, b.R_cam_obj) for a, b in zip(with_pass, without, strict=True))
+
+
+def test_the_depth_fit_score_is_eq3_times_the_squared_depth_consistency(box_scene):
+    from waldo.verification import consistency_tolerance_mm, depth_consistency
+
+    cfg = with_tiny_backbone(preset("waldo").replace(**{"pipeline.hypotheses": 3, "pipeline.fit_score": "eq3_depth"}))
+    est = WaldoEstimator(cfg, weights="random", seed=4)
+    result = est.estimate(box_scene.observation, box_scene.model)
+    cloud = next(iter(est._models.values())).cloud
+    pts_mm, obs_mm = cloud.points * cloud.radius_mm, est.last_diagnostics.obs_points_cam_mm
+    obs = box_scene.observation
+    tol = consistency_tolerance_mm(box_scene.model.diameter_mm)
+    for e in result:
+        c = depth_consistency(e.R_cam_obj[None], e.t_cam_obj_mm[None], pts_mm, cloud.normals, obs.depth_m, obs.K, obs.mask, tol)[0]
+        assert e.score == pytest.approx(_fit(pts_mm, e.R_cam_obj, e.t_cam_obj_mm, obs_mm, cloud.radius_mm) * c**2, rel=2e-3, abs=1e-6)
+    assert [e.score for e in result] == sorted((e.score for e in result), reverse=True)

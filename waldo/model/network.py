@@ -127,15 +127,18 @@ class WaldoNet(nn.Module):
         prior_o: torch.Tensor | None = None,
         prior_m: torch.Tensor | None = None,
         prior_pose: PriorPose | None = None,
+        geo_o: torch.Tensor | None = None,
     ) -> list[torch.Tensor]:
         """Coarse assignment logits per block, (B, 1+No, 1+Nm), from embeddings and geometry.
 
-        ``geo_m``: the model side's ``coarse_geometry`` when cached (it is fixed per object).
+        ``geo_m``: the model side's ``coarse_geometry`` when cached (it is fixed per object);
+        ``geo_o``: the observed side's, when one observation is matched more than once.
         ``prior_o`` / ``prior_m``: (B, N, prior_dim) registration-prior features of the coarse
         points (``waldo.prior.prior_features``), required by a network built with a prior.
         ``prior_pose``: the prior's pose, required by a network built with the prior kernel.
         """
-        geo_o = self.coarse_geo(pts_o, nrm_o)
+        if geo_o is None:
+            geo_o = self.coarse_geo(pts_o, nrm_o)
         if geo_m is None:
             geo_m = self.coarse_geo(pts_m, nrm_m)
         x_o, x_m = self.coarse_in(emb_o), self.coarse_in(emb_m)
