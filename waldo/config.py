@@ -163,6 +163,9 @@ class PipelineConfig:
     # hypotheses all sit near the prior's pose, so when the prior is wrong every candidate is
     # (waldo/train/README.md, "Eleventh session").
     prior_free_pass: bool = False
+    # ... skipped when the first pass's best-fitting hypothesis agrees with the depth map
+    # (waldo.verification) on more than this share of its seeable surface (1.0: never skipped)
+    prior_free_skip_above: float = 1.0
     # The score of a pose wherever poses are compared (pooling the two coarse passes, the guard,
     # the "fit" ranking): "eq3" (Eq. 3 over every observed point against the whole model cloud) or
     # "eq3_depth" (Eq. 3 x the squared share of the posed model's seeable surface that agrees with
@@ -234,7 +237,10 @@ _GUARD = {"pose_ranking": "fit", "refine_guard": True}
 #: check picks them. Chosen on the two validation sets (tenth-session weights): seen objects waldo
 #: 0.840 -> 0.877, sam6d 0.840 -> 0.866; untextured validation meshes waldo 0.668 -> 0.718, sam6d
 #: 0.658 -> 0.668. Either switch alone: waldo 0.695 / 0.668, sam6d - / 0.657 on the meshes.
-_CANDIDATES = {"prior_free_pass": True, "fit_score": "eq3_depth"}
+#: The second pass is skipped when the first pass's best pose agrees with the depth map on more than
+#: 90 % of its seeable surface (``prior_free_skip_above``): on the same sets that skipped 53-69 % of the
+#: second passes and cost at most 0.001 UAR (scored offline from the probe's candidates).
+_CANDIDATES = {"prior_free_pass": True, "prior_free_skip_above": 0.9, "fit_score": "eq3_depth"}
 #: The coarse hypothesis budget of both presets (not one of WALDO's extensions, so the same for
 #: both): 3,000 triplets drawn, the 150 with the lowest residual scored by Eq. 3, half of the
 #: defaults (SAM-6D's 6,000 / 300). Ninth session, for latency, chosen on the two validation sets
@@ -358,6 +364,8 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError("pipeline.prior_hypothesis needs matcher.registration_prior (a network that reads the prior)")
     if p.svd_correspondence not in ("mean", "argmax"):
         raise WaldoError(f"pipeline.svd_correspondence={p.svd_correspondence!r}; expected 'mean' or 'argmax'")
+    if not 0.0 <= p.prior_free_skip_above <= 1.0:
+        raise WaldoError(f"pipeline.prior_free_skip_above={p.prior_free_skip_above} must be in [0, 1] (a share of the seeable surface)")
     if p.fit_score not in ("eq3", "eq3_depth"):
         raise WaldoError(f"pipeline.fit_score={p.fit_score!r}; expected 'eq3' or 'eq3_depth'")
     if p.svd_trim_iters < 0:

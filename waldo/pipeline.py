@@ -238,18 +238,21 @@ class WaldoEstimator:
         obs_pts_t, mdl_pts_t = torch.as_tensor(obs.points), torch.as_tensor(mdl.points)
         tolerance_mm = consistency_tolerance_mm(model.diameter_mm)
 
+        def consistency(R_: torch.Tensor, t_: torch.Tensor) -> np.ndarray:
+            """(H,) depth consistency of the poses (waldo.verification), normalised units in."""
+            return depth_consistency(
+                R_.double().cpu().numpy(), t_.double().cpu().numpy() * obs.radius_mm + obs.centroid_mm,
+                mdl.points.astype(np.float64) * mdl.radius_mm, mdl.normals,
+                observation.depth_m, observation.K, observation.mask, tolerance_mm,
+            )
+
         def fit(R_: torch.Tensor, t_: torch.Tensor) -> torch.Tensor:
             """Eq. 3 on every observed point against the whole model cloud; with fit_score
-            "eq3_depth", times the squared depth consistency (waldo.verification)."""
+            "eq3_depth", times the squared depth consistency."""
             R_c, t_c = R_.float().cpu(), t_.float().cpu()
             score = eq3_scores(R_c, t_c, obs_pts_t, mdl_pts_t, tree=prepared.tree)
             if p.fit_score == "eq3_depth":
-                consistency = depth_consistency(
-                    R_c.double().numpy(), t_c.double().numpy() * obs.radius_mm + obs.centroid_mm,
-                    mdl.points.astype(np.float64) * mdl.radius_mm, mdl.normals,
-                    observation.depth_m, observation.K, observation.mask, tolerance_mm,
-                )
-                score = score * torch.as_tensor(consistency, dtype=score.dtype) ** 2
+                score = score * torch.as_tensor(consistency(R_c, t_c), dtype=score.dtype) ** 2
             return score
 
         def coarse_pass(prior_: RegistrationPrior | None) -> torch.Tensor:
@@ -285,11 +288,15 @@ class WaldoEstimator:
         hyp = draw(coarse)
         coarse_fit = None  # the hypotheses' fit scores, when pooling computed them
         if p.prior_free_pass and prior is not None and prior.found:
-            t1 = time.perf_counter()
-            withheld = RegistrationPrior(R=np.eye(3), t=np.zeros(3), fitness=0.0, found=False)
-            coarse_free = coarse_pass(withheld)
-            timings["coarse_prior_free"] = time.perf_counter() - t1
-            hyp, coarse_fit = best_fitting([hyp, draw(coarse_free)], p.hypotheses, fit)
+            coarse_fit = fit(hyp.R, hyp.t)
+            best = int(torch.argmax(coarse_fit))
+            # the second pass is skipped when the first pass's best pose already agrees with the depth map
+            if consistency(hyp.R[best : best + 1], hyp.t[best : best + 1])[0] <= p.prior_free_skip_above:
+                t1 = time.perf_counter()
+                withheld = RegistrationPrior(R=np.eye(3), t=np.zeros(3), fitness=0.0, found=False)
+                coarse_free = coarse_pass(withheld)
+                timings["coarse_prior_free"] = time.perf_counter() - t1
+                hyp, coarse_fit = best_fitting([hyp, draw(coarse_free)], p.hypotheses, fit)
         if p.prior_hypothesis and prior is not None and prior.found:
             coarse_fit = None
             hyp = Hypotheses(

@@ -246,3 +246,19 @@ def test_the_depth_fit_score_is_eq3_times_the_squared_depth_consistency(box_scen
         c = depth_consistency(e.R_cam_obj[None], e.t_cam_obj_mm[None], pts_mm, cloud.normals, obs.depth_m, obs.K, obs.mask, tol)[0]
         assert e.score == pytest.approx(_fit(pts_mm, e.R_cam_obj, e.t_cam_obj_mm, obs_mm, cloud.radius_mm) * c**2, rel=2e-3, abs=1e-6)
     assert [e.score for e in result] == sorted((e.score for e in result), reverse=True)
+
+
+def test_the_prior_free_pass_is_skipped_when_the_first_pass_agrees_with_the_depth_map(box_scene):
+    cfg = with_tiny_backbone(preset("waldo").replace(**{"pipeline.hypotheses": 2, "pipeline.prior_free_skip_above": 1.0}))
+    always = WaldoEstimator(cfg, weights="random", seed=6).estimate(box_scene.observation, box_scene.model)
+    assert "coarse_prior_free" in always[0].timings_s  # 1.0: never skipped
+    # 0.0: skipped as soon as any of the best pose's seeable surface agrees, as if there were no second pass
+    skipping = WaldoEstimator(cfg.replace(**{"pipeline.prior_free_skip_above": 0.0}), weights="random", seed=6)
+    skipped = skipping.estimate(box_scene.observation, box_scene.model)
+    single = WaldoEstimator(cfg.replace(**{"pipeline.prior_free_pass": False}), weights="random", seed=6)
+    without = single.estimate(box_scene.observation, box_scene.model)
+    assert "coarse_prior_free" not in skipped[0].timings_s
+    assert [e.score for e in skipped] == pytest.approx([e.score for e in without])
+    assert all(np.allclose(a.R_cam_obj, b.R_cam_obj) for a, b in zip(skipped, without, strict=True))
+    with pytest.raises(WaldoError, match="prior_free_skip_above"):
+        preset("waldo").replace(**{"pipeline.prior_free_skip_above": 1.5})
