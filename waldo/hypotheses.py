@@ -7,7 +7,6 @@ All points here are in normalised units (mm / object radius); poses map model po
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,22 +66,22 @@ def eq3_scores(
     return pts_o.shape[0] / d.sum(dim=1).clamp_min(1e-9)
 
 
-def best_fitting(
-    sets: list[Hypotheses], k: int, fit: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-) -> tuple[Hypotheses, torch.Tensor]:
-    """The ``k`` hypotheses of ``sets`` (pooled) with the highest ``fit(R, t)`` (H,), best first,
-    and their fits.
+def best_fitting(sets: list[Hypotheses], fits: torch.Tensor, k: int) -> tuple[Hypotheses, torch.Tensor]:
+    """The ``k`` hypotheses of ``sets`` (pooled in order) with the highest ``fits`` (H,), best
+    first, and their fits.
 
     Hypotheses drawn from different assignments need one scale to be compared on, which their
     own scores (Eq. 3 over each assignment's foreground coarse points) are not: the pipeline
-    passes Eq. 3 over every observed point against the whole model cloud (``eq3_scores``).
+    passes its fit score, Eq. 3 over every observed point against the whole model cloud.
     """
-    if k < 1 or not sets:
-        raise ValueError(f"best_fitting: need k >= 1 and at least one hypothesis set (k={k}, {len(sets)} sets)")
-    R = torch.cat([h.R for h in sets])
+    R = torch.cat([h.R for h in sets]) if sets else None
+    if k < 1 or R is None or len(fits) != len(R):
+        raise ValueError(
+            f"best_fitting: need k >= 1 and one fit per pooled hypothesis (k={k}, {len(sets)} sets, "
+            f"{0 if R is None else len(R)} hypotheses, {len(fits)} fits)"
+        )
     t = torch.cat([h.t for h in sets])
     scores = torch.cat([h.scores for h in sets])
-    fits = fit(R, t)
     order = torch.argsort(fits, descending=True, stable=True)[:k]
     return Hypotheses(R=R[order], t=t[order], scores=scores[order]), fits[order]
 

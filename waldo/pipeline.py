@@ -51,7 +51,7 @@ from waldo.matching import (
 from waldo.model.factory import build_network
 from waldo.model.network import WaldoNet
 from waldo.observation import process_observation
-from waldo.prior import RegistrationPrior, model_reference
+from waldo.prior import NO_PRIOR, RegistrationPrior, model_reference
 from waldo.sampling import farthest_point_sampling
 from waldo.types import EstimateDiagnostics, NoEstimate, ObjectModel, Observation, PoseEstimate
 from waldo.verification import consistency_tolerance_mm, depth_consistency
@@ -233,16 +233,15 @@ class WaldoEstimator:
         pts_mc = torch.as_tensor(mdl.points[mdl_ci], device=dev)
         obs_nrm_c = torch.as_tensor(obs.normals[obs_ci], device=dev)[None]
         mdl_nrm_c = torch.as_tensor(mdl.normals[mdl_ci], device=dev)[None]
-        geo_o: list[torch.Tensor] = []  # the observed side's geometric embedding, shared by both coarse passes
-
         obs_pts_t, mdl_pts_t = torch.as_tensor(obs.points), torch.as_tensor(mdl.points)
+        mdl_pts_mm = mdl.points.astype(np.float64) * mdl.radius_mm
         tolerance_mm = consistency_tolerance_mm(model.diameter_mm)
 
         def consistency(R_: torch.Tensor, t_: torch.Tensor) -> np.ndarray:
             """(H,) depth consistency of the poses (waldo.verification), normalised units in."""
             return depth_consistency(
                 R_.double().cpu().numpy(), t_.double().cpu().numpy() * obs.radius_mm + obs.centroid_mm,
-                mdl.points.astype(np.float64) * mdl.radius_mm, mdl.normals,
+                mdl_pts_mm, mdl.normals,
                 observation.depth_m, observation.K, observation.mask, tolerance_mm,
             )
 
@@ -258,16 +257,13 @@ class WaldoEstimator:
         def coarse_pass(prior_: RegistrationPrior | None) -> torch.Tensor:
             feats = coarse_prior_features(prior_, obs.points, mdl.points, obs_ci, mdl_ci, prepared.tree)
             prior_o, prior_m = (None, None) if feats is None else (torch.as_tensor(f, device=dev)[None] for f in feats)
-            if not geo_o and self.assignment_override is None:
-                with torch.inference_mode():
-                    geo_o.append(self.net.coarse_geometry(pts_oc[None], obs_nrm_c))
             return self._logits(
                 "coarse",
                 lambda: self.net.coarse_logits(
                     emb_o[:, obs_ci], pts_oc[None], obs_nrm_c, prepared.emb[:, mdl_ci], pts_mc[None], mdl_nrm_c,
                     all_blocks=False, geo_m=prepared.coarse_geo, prior_o=prior_o, prior_m=prior_m,
                     prior_pose=prior_pose_tensors([prior_], dev) if cfg.matcher.prior_kernel else None,
-                    geo_o=geo_o[0] if geo_o else None,
+                    geo_o=geo_o,
                 ),
                 pts_oc[None], pts_mc[None], obs,
             )[0]
@@ -280,6 +276,8 @@ class WaldoEstimator:
             )
 
         t0 = time.perf_counter()
+        # the observed side's geometric embedding, shared by both coarse passes (an override needs none)
+        geo_o = None if self.assignment_override is not None else self.net.coarse_geometry(pts_oc[None], obs_nrm_c)
         coarse = coarse_pass(prior)
         timings["coarse"] = time.perf_counter() - t0
 
@@ -293,10 +291,10 @@ class WaldoEstimator:
             # the second pass is skipped when the first pass's best pose already agrees with the depth map
             if consistency(hyp.R[best : best + 1], hyp.t[best : best + 1])[0] <= p.prior_free_skip_above:
                 t1 = time.perf_counter()
-                withheld = RegistrationPrior(R=np.eye(3), t=np.zeros(3), fitness=0.0, found=False)
-                coarse_free = coarse_pass(withheld)
+                coarse_free = coarse_pass(NO_PRIOR)
                 timings["coarse_prior_free"] = time.perf_counter() - t1
-                hyp, coarse_fit = best_fitting([hyp, draw(coarse_free)], p.hypotheses, fit)
+                free = draw(coarse_free)
+                hyp, coarse_fit = best_fitting([hyp, free], torch.cat([coarse_fit, fit(free.R, free.t)]), p.hypotheses)
         if p.prior_hypothesis and prior is not None and prior.found:
             coarse_fit = None
             hyp = Hypotheses(

@@ -42,7 +42,7 @@ from waldo.identity_cache import IdentityCache
 from waldo.types import ObjectModel
 
 __all__ = [
-    "FPFH_ICP_REGISTRATION", "PRIOR_DIM", "REGISTRATIONS", "RegistrationPrior", "RegistrationSettings", "model_reference",
+    "FPFH_ICP_REGISTRATION", "NO_PRIOR", "PRIOR_DIM", "REGISTRATIONS", "RegistrationPrior", "RegistrationSettings", "model_reference",
     "point_to_plane_icp", "reference_cloud", "registration_prior", "prior_features",
 ]
 
@@ -125,6 +125,11 @@ class RegistrationPrior:
     found: bool
 
 
+#: no registration (a cloud too small to register, or the prior withheld on purpose): its features
+#: are zero and its kernel adds nothing
+NO_PRIOR = RegistrationPrior(R=np.eye(3), t=np.zeros(3), fitness=0.0, found=False)
+
+
 def model_reference(model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
     """The whole model cloud (every template point) in normalised units, with its normals: the
     registration target, the same array for an object every time it is asked (cached), so
@@ -201,13 +206,12 @@ def registration_prior(
             raise ObservationError(f"registration_prior: {name} must be finite (N, 3); got shape {arr.shape}")
     if runs < 1:
         raise ValueError(f"registration_prior: runs={runs} must be >= 1")
-    none = RegistrationPrior(R=np.eye(3), t=np.zeros(3), fitness=0.0, found=False)
     reg = o3d.pipelines.registration
     with open3d_threads(1):  # Open3D's threaded RANSAC is not reproducible
         obs_cloud, obs_feat = _fpfh_cloud(obs_points, obs_normals, s)
         mdl_cloud, mdl_feat = _model_side(model_points, model_normals, s)
         if len(obs_cloud.points) < MIN_VOXELS or len(mdl_cloud.points) < MIN_VOXELS:
-            return none
+            return NO_PRIOR
         if s.icp_voxel > 0:  # a finer observed cloud against the whole reference
             icp_source = open3d_cloud(obs_points, obs_normals, s.icp_voxel)
             icp_target = reference_cloud(model_points, model_normals)
@@ -227,7 +231,7 @@ def registration_prior(
             if best_T is None or score > best_score:
                 best_T, best_score = T, score
     if best_T is None or best_score <= 0.0:
-        return none
+        return NO_PRIOR
     # best_T maps observation -> model; invert to the convention used everywhere: p_obs = R p_model + t
     R, t = invert_rigid(best_T[:3, :3], best_T[:3, 3])
     return RegistrationPrior(R=R, t=t, fitness=best_score, found=True)

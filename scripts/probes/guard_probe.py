@@ -32,7 +32,7 @@ from tasks.scoring.recall import ScoringModel, pose_correctness, visibility_deci
 from waldo.config import preset
 from waldo.geometry import invert_rigid
 from waldo.pipeline import WaldoEstimator
-from waldo.prior import RegistrationPrior
+from waldo.prior import NO_PRIOR
 
 
 def collect(dataset_dir: str, per_decile: int, method: str, weights: str | None, overrides: dict, prior_free: bool) -> list[dict]:
@@ -68,7 +68,7 @@ def collect(dataset_dir: str, per_decile: int, method: str, weights: str | None,
     real_prior = pipeline_mod.observation_prior
 
     def failed_prior(*a, **k):
-        return RegistrationPrior(R=np.eye(3), t=np.zeros(3), fitness=0.0, found=False)
+        return NO_PRIOR
 
     def estimate(obs, model):
         calls.clear()

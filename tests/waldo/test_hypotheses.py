@@ -105,11 +105,14 @@ def test_best_fitting_keeps_the_k_poses_that_fit_best_across_the_pooled_sets():
     def fit(R, t):
         return eq3_scores(R, t, observed, model)
 
-    best, fits = best_fitting([a, b], 2, fit)
+    pooled_fits = torch.cat([fit(a.R, a.t), fit(b.R, b.t)])
+    best, fits = best_fitting([a, b], pooled_fits, 2)
     assert torch.allclose(fits, eq3_scores(best.R, best.t, observed, model))
     assert torch.allclose(best.R[0], b.R[0]) and torch.allclose(best.R[1], a.R[1])  # true, then 20 degrees off
     assert fits[0] > fits[1]
     assert best.scores.tolist() == [0.0, 1.0]  # each keeps its own set's score
-    assert len(best_fitting([a, b], 9, fit)[0].R) == 4  # k beyond the pool keeps every pose
+    assert len(best_fitting([a, b], pooled_fits, 9)[0].R) == 4  # k beyond the pool keeps every pose
     with pytest.raises(ValueError, match="k >= 1"):
-        best_fitting([a], 0, fit)
+        best_fitting([a], pooled_fits[:2], 0)
+    with pytest.raises(ValueError, match="one fit per pooled hypothesis"):
+        best_fitting([a, b], pooled_fits[:3], 2)
