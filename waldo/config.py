@@ -111,7 +111,9 @@ class PipelineConfig:
     """Inference-time switches: everything the paper adds to SAM-6D is one of these."""
 
     sampling: Sampling = "dynamic"
-    sampling_method: Literal["gumbel", "alias"] = "gumbel"
+    # how the dynamic draw is made: without replacement proportional to the weights (Gumbel-top-k or
+    # Walker alias, the paper's), or "fps": farthest-point sampling with weight-scaled distances
+    sampling_method: Literal["gumbel", "alias", "fps"] = "gumbel"
     hypotheses: int = 8  # K
     refine_steps: int = 2  # N dense passes; the refined pose is the next hypothesis
     hypothesis_samples: int = 6000  # correspondence triplets drawn from the coarse assignment
@@ -166,6 +168,12 @@ class PipelineConfig:
     # ... skipped when the first pass's best-fitting hypothesis agrees with the depth map
     # (waldo.verification) on more than this share of its seeable surface (1.0: never skipped)
     prior_free_skip_above: float = 1.0
+    # how many of the two passes' 2K hypotheses go on to the dense stage (0: K, as with one pass)
+    pooled_hypotheses: int = 0
+    # Whose occlusion tokens drive dynamic sampling when both passes ran: "first" (the
+    # prior-guided pass, always run) or "best" (the pass that drew the best-fitting hypothesis:
+    # when the prior is wrong, so is its pass's idea of what is visible)
+    visibility_pass: Literal["first", "best"] = "first"
     # The score of a pose wherever poses are compared (pooling the two coarse passes, the guard,
     # the "fit" ranking): "eq3" (Eq. 3 over every observed point against the whole model cloud) or
     # "eq3_depth" (Eq. 3 x the squared share of the posed model's seeable surface that agrees with
@@ -354,6 +362,8 @@ def _validate(config: WaldoConfig) -> None:
     p, m = config.pipeline, config.matcher
     if p.sampling not in ("dynamic", "uniform"):
         raise WaldoError(f"pipeline.sampling={p.sampling!r}; expected 'dynamic' or 'uniform'")
+    if p.sampling_method not in ("gumbel", "alias", "fps"):
+        raise WaldoError(f"pipeline.sampling_method={p.sampling_method!r}; expected 'gumbel', 'alias' or 'fps'")
     if p.pose_ranking not in ("confidence", "fit"):
         raise WaldoError(f"pipeline.pose_ranking={p.pose_ranking!r}; expected 'confidence' or 'fit'")
     if p.depth_refinement and p.pose_ranking != "fit":
@@ -366,6 +376,10 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError(f"pipeline.svd_correspondence={p.svd_correspondence!r}; expected 'mean' or 'argmax'")
     if not 0.0 <= p.prior_free_skip_above <= 1.0:
         raise WaldoError(f"pipeline.prior_free_skip_above={p.prior_free_skip_above} must be in [0, 1] (a share of the seeable surface)")
+    if not 0 <= p.pooled_hypotheses <= 2 * p.hypotheses:
+        raise WaldoError(f"pipeline.pooled_hypotheses={p.pooled_hypotheses} must be in [0, 2K = {2 * p.hypotheses}] (0: K)")
+    if p.visibility_pass not in ("first", "best"):
+        raise WaldoError(f"pipeline.visibility_pass={p.visibility_pass!r}; expected 'first' or 'best'")
     if p.fit_score not in ("eq3", "eq3_depth"):
         raise WaldoError(f"pipeline.fit_score={p.fit_score!r}; expected 'eq3' or 'eq3_depth'")
     if p.svd_trim_iters < 0:

@@ -61,7 +61,8 @@ def eq3_scores(
     # query one k-d tree of the model points (far cheaper than H dense distance matrices)
     in_model = ((pts_o[None] - t[:, None]) @ R).reshape(-1, 3)  # rows of R^T (p - t)
     tree = tree if tree is not None else cKDTree(pts_m.double().numpy())
-    d, _ = tree.query(in_model.double().numpy(), k=1)
+    # as many query threads as torch may use (1 in sweep workers, which share the cores)
+    d, _ = tree.query(in_model.double().numpy(), k=1, workers=torch.get_num_threads())
     d = torch.as_tensor(d, dtype=R.dtype).view(len(R), -1)
     return pts_o.shape[0] / d.sum(dim=1).clamp_min(1e-9)
 

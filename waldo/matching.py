@@ -41,6 +41,7 @@ from waldo.sampling import (
     inverse_distance_interpolate,
     pad_indices,
     sample_without_replacement,
+    weighted_farthest_point_sampling,
 )
 from waldo.types import ObjectModel, Observation
 
@@ -231,11 +232,14 @@ def select_dense(
 ) -> np.ndarray:
     """(n,) dense-set indices: farthest-point samples (``sampling="uniform"``) or, with
     ``sampling="dynamic"``, a draw without replacement proportional to visibility (floored so
-    every point stays drawable) raised to ``pipeline.visibility_power``."""
+    every point stays drawable) raised to ``pipeline.visibility_power``; with
+    ``sampling_method="fps"`` farthest-point sampling with distances scaled by those weights."""
     p = config.pipeline
     if p.sampling == "uniform" or visibility is None:
         return farthest_point_sampling(points, n, rng)
     weights = np.maximum(visibility, p.visibility_floor) ** p.visibility_power
+    if p.sampling_method == "fps":
+        return weighted_farthest_point_sampling(points, weights, n, rng)
     return sample_without_replacement(weights, n, rng, method=p.sampling_method)
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,8 +185,8 @@ class WaldoEstimator:
 
     # ------------------------------------------------------------------ per instance
     def estimate(self, observation: Observation, model: ObjectModel) -> list[PoseEstimate] | NoEstimate:
-        """Ranked estimates (best first; one per hypothesis, K of them, K + 1 with the prior's
-        hypothesis) or ``NoEstimate``."""
+        """Ranked estimates (best first; one per hypothesis: K of them, ``pooled_hypotheses`` when
+        both coarse passes ran, one more with the prior's hypothesis) or ``NoEstimate``."""
         with torch.inference_mode():
             return self._estimate(observation, model)
 
@@ -217,14 +218,22 @@ class WaldoEstimator:
         obs = observed_cloud(processed, p.observed_points, rng, cfg.matcher.descriptor_radii)
         obs_ci = farthest_point_sampling(obs.points, cfg.matcher.coarse_points, rng)
         timings["preparation"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        prior = observation_prior(obs, model, cfg, rng)
-        if prior is not None:
-            timings["prior"] = time.perf_counter() - t0
 
-        t0 = time.perf_counter()
-        emb_o = embed_observation(self.net, obs, self.device)
-        timings["backbone"] = time.perf_counter() - t0
+        def timed_prior() -> tuple[RegistrationPrior | None, float]:
+            t1 = time.perf_counter()
+            return observation_prior(obs, model, cfg, rng), time.perf_counter() - t1
+
+        # The prior's Open3D registration runs on one core (reproducible RANSAC) and releases the
+        # GIL: it overlaps the image backbone instead of leaving the other core idle. Nothing
+        # else touches ``rng`` until it is joined, so the draws stay in the same order.
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            prior_job = pool.submit(timed_prior)
+            t0 = time.perf_counter()
+            emb_o = embed_observation(self.net, obs, self.device)
+            timings["backbone"] = time.perf_counter() - t0
+            prior, prior_s = prior_job.result()
+        if prior is not None:
+            timings["prior"] = prior_s  # overlapped with the backbone: the stages sum to more than total
 
         dev = self.device
         mdl = prepared.cloud
@@ -284,6 +293,7 @@ class WaldoEstimator:
         t0 = time.perf_counter()
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
         hyp = draw(coarse)
+        tokens = coarse  # the assignment whose occlusion tokens drive dynamic sampling
         coarse_fit = None  # the hypotheses' fit scores, when pooling computed them
         if p.prior_free_pass and prior is not None and prior.found:
             coarse_fit = fit(hyp.R, hyp.t)
@@ -294,7 +304,11 @@ class WaldoEstimator:
                 coarse_free = coarse_pass(NO_PRIOR)
                 timings["coarse_prior_free"] = time.perf_counter() - t1
                 free = draw(coarse_free)
-                hyp, coarse_fit = best_fitting([hyp, free], torch.cat([coarse_fit, fit(free.R, free.t)]), p.hypotheses)
+                free_fit = fit(free.R, free.t)
+                if p.visibility_pass == "best" and free_fit.max() > coarse_fit.max():
+                    tokens = coarse_free
+                keep = p.pooled_hypotheses or p.hypotheses
+                hyp, coarse_fit = best_fitting([hyp, free], torch.cat([coarse_fit, free_fit]), keep)
         if p.prior_hypothesis and prior is not None and prior.found:
             coarse_fit = None
             hyp = Hypotheses(
@@ -308,7 +322,7 @@ class WaldoEstimator:
         vis_o = vis_m = None
         if p.sampling == "dynamic":
             vis_o, vis_m = visibility_from_coarse(
-                coarse, obs.points[obs_ci], mdl.points[mdl_ci], obs.points, mdl.points, p.interpolation_k
+                tokens, obs.points[obs_ci], mdl.points[mdl_ci], obs.points, mdl.points, p.interpolation_k
             )
         n_dense = cfg.matcher.dense_points
         d_o = select_dense(obs.points, vis_o, n_dense, cfg, rng)

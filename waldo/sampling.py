@@ -14,6 +14,7 @@ from waldo.errors import WaldoError
 
 __all__ = [
     "farthest_point_sampling",
+    "weighted_farthest_point_sampling",
     "gumbel_top_k",
     "AliasTable",
     "alias_sample_without_replacement",
@@ -76,6 +77,49 @@ def farthest_point_sampling(
     min_d2 = squared_distances_to(start_index).copy()
     for i in range(1, n):
         nxt = int(np.argmax(min_d2))
+        chosen[i] = nxt
+        np.minimum(min_d2, squared_distances_to(nxt), out=min_d2)
+    return chosen
+
+
+def weighted_farthest_point_sampling(
+    points: np.ndarray, weights: np.ndarray, n: int, rng: np.random.Generator
+) -> np.ndarray:
+    """(n,) int64 distinct indices: farthest-point sampling with each point's distance to the
+    chosen set scaled by its weight (next = argmax w_i * min_j |p_i - p_j|).
+
+    A draw proportional to the weights clumps (repeats nothing, but leaves holes where the random
+    draw happened to thin out); this keeps farthest-point coverage and still skips low-weight
+    regions until the high-weight ones are covered at a spacing w times finer. Uniform weights give
+    plain farthest-point sampling. The first point is drawn from ``rng`` proportional to the
+    weights. Fewer than n points: all of them, then random repeats (``pad_indices``).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    w = _check_probs(weights)
+    if len(w) != len(points):
+        raise WaldoError(f"weighted_farthest_point_sampling: {len(w)} weights for {len(points)} points")
+    N = len(points)
+    if N <= n:
+        return pad_indices(np.arange(N, dtype=np.int64), n, rng)
+    w2 = (w / w.max()) ** 2  # the criterion on squared distances
+    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
+    d2, tmp, score = np.empty(N), np.empty(N), np.empty(N)
+
+    def squared_distances_to(i: int) -> np.ndarray:  # as farthest_point_sampling, per axis in place
+        np.subtract(x, x[i], out=d2)
+        np.multiply(d2, d2, out=d2)
+        np.subtract(y, y[i], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        np.add(d2, tmp, out=d2)
+        np.subtract(z, z[i], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        return np.add(d2, tmp, out=d2)
+
+    chosen = np.empty(n, dtype=np.int64)
+    chosen[0] = int(rng.choice(N, p=w / w.sum()))
+    min_d2 = squared_distances_to(int(chosen[0])).copy()
+    for i in range(1, n):
+        nxt = int(np.argmax(np.multiply(min_d2, w2, out=score)))
         chosen[i] = nxt
         np.minimum(min_d2, squared_distances_to(nxt), out=min_d2)
     return chosen

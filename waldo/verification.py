@@ -54,9 +54,9 @@ def depth_consistency(
     t = np.asarray(t_mm, dtype=np.float64).reshape(-1, 3)
     pts = np.asarray(points_mm, dtype=np.float64)
     nrm = np.asarray(normals, dtype=np.float64)
-    depth_mm = np.nan_to_num(np.asarray(depth_m, dtype=np.float64), nan=0.0) * 1000.0
+    depth_m = np.asarray(depth_m)
     mask = np.asarray(mask, dtype=bool)
-    h_img, w_img = depth_mm.shape
+    h_img, w_img = depth_m.shape
     p = np.einsum("hij,nj->hni", R, pts) + t[:, None]  # (H, N, 3) camera frame
     n = np.einsum("hij,nj->hni", R, nrm)
     facing = (n * -p).sum(axis=2) > 0  # towards the camera at the camera's origin
@@ -67,7 +67,8 @@ def depth_consistency(
     inside = facing & (z > 0) & np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u < w_img) & (v >= 0) & (v < h_img)
     ui = np.where(inside, u, 0).astype(np.int64)
     vi = np.where(inside, v, 0).astype(np.int64)
-    z_obs = np.where(inside, depth_mm[vi, ui], 0.0)
+    # only the projected pixels are read and converted (not the whole image, once per call)
+    z_obs = np.where(inside, np.nan_to_num(depth_m[vi, ui].astype(np.float64), nan=0.0) * 1000.0, 0.0)
     in_mask = inside & mask[vi, ui]
     valid = inside & (z_obs > 0)
     near = np.abs(z - z_obs) < tolerance_mm

@@ -67,3 +67,17 @@ def test_visibility_power_sharpens_a_flat_but_informative_draw():
 def test_visibility_power_must_be_positive():
     with pytest.raises(WaldoError, match="visibility_power"):
         preset("waldo").replace(**{"pipeline.visibility_power": 0.0})
+
+
+def test_dynamic_dense_sampling_by_weighted_farthest_points():
+    from waldo.matching import select_dense
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, size=(2000, 3))
+    visibility = np.where(pts[:, 0] > 0.5, 0.9, 0.1)
+    cfg = preset("waldo").replace(**{"pipeline.sampling_method": "fps", "pipeline.visibility_power": 2.0})
+    idx = select_dense(pts, visibility, 300, cfg, np.random.default_rng(1))
+    assert len(set(idx.tolist())) == 300
+    assert visibility[idx].mean() > 0.7  # the visible quarter first, at 9x the spacing weight
+    with pytest.raises(WaldoError, match="sampling_method"):
+        preset("waldo").replace(**{"pipeline.sampling_method": "random"})

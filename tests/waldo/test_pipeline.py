@@ -262,3 +262,60 @@ def test_the_prior_free_pass_is_skipped_when_the_first_pass_agrees_with_the_dept
     assert all(np.allclose(a.R_cam_obj, b.R_cam_obj) for a, b in zip(skipped, without, strict=True))
     with pytest.raises(WaldoError, match="prior_free_skip_above"):
         preset("waldo").replace(**{"pipeline.prior_free_skip_above": 1.5})
+
+
+def test_dynamic_sampling_reads_the_tokens_of_the_pass_that_drew_the_best_hypothesis(box_scene):
+    """With ``visibility_pass="best"`` the occlusion tokens come from the prior-free pass when its
+    hypothesis fits best; with "first" always from the prior-guided pass."""
+    from waldo.geometry import random_rotation
+    from waldo.matching import visibility_from_coarse
+
+    R_wrong = random_rotation(np.random.default_rng(11)) @ box_scene.R_gt
+    wrong = true_correspondence_oracle(R_wrong, box_scene.t_gt_mm + np.array([0.0, 0.0, 40.0]))
+    right = true_correspondence_oracle(box_scene.R_gt, box_scene.t_gt_mm)
+
+    def run(visibility_pass):
+        coarse_calls = []
+
+        def override(q):  # the prior-guided pass sees a wrong pose, the prior-free pass the true one
+            if q.stage != "coarse":
+                return right(q)
+            logits = (wrong if not coarse_calls else right)(q)
+            coarse_calls.append((q, logits))
+            return logits
+
+        cfg = with_tiny_backbone(preset("waldo").replace(**{
+            "pipeline.hypotheses": 2, "pipeline.prior_free_skip_above": 1.0, "pipeline.visibility_pass": visibility_pass,
+        }))
+        est = WaldoEstimator(cfg, weights="random", seed=2, assignment_override=override)
+        est.estimate(box_scene.observation, box_scene.model)
+        assert len(coarse_calls) == 2  # both passes ran
+        diag = est.last_diagnostics
+        q = coarse_calls[0][0]
+        obs_all = (diag.obs_points_cam_mm - q.centroid_mm) / q.radius_mm
+        model_all = next(iter(est._models.values())).cloud.points
+        expected = [
+            1.0 - visibility_from_coarse(logits[0], q_.obs_points[0].numpy(), q_.model_points[0].numpy(), obs_all, model_all)[0]
+            for q_, logits in coarse_calls
+        ]
+        return diag.obs_prob_bg, expected
+
+    first, (from_first, from_second) = run("first")
+    assert not np.allclose(from_first, from_second, atol=1e-3)  # the two passes disagree on what is seen
+    assert np.allclose(first, from_first, atol=1e-6)
+    best, (_, from_second) = run("best")
+    assert np.allclose(best, from_second, atol=1e-6)
+    with pytest.raises(WaldoError, match="visibility_pass"):
+        preset("waldo").replace(**{"pipeline.visibility_pass": "last"})
+
+
+def test_pooled_hypotheses_sets_how_many_of_the_two_passes_go_on(box_scene):
+    cfg = with_tiny_backbone(preset("waldo").replace(**{"pipeline.hypotheses": 2, "pipeline.prior_free_skip_above": 1.0}))
+    both = WaldoEstimator(cfg.replace(**{"pipeline.pooled_hypotheses": 4}), weights="random", seed=3)
+    result = both.estimate(box_scene.observation, box_scene.model)
+    assert "coarse_prior_free" in result[0].timings_s and len(result) == len(both.last_diagnostics.hypotheses) == 4
+    default = WaldoEstimator(cfg, weights="random", seed=3).estimate(box_scene.observation, box_scene.model)
+    assert len(default) == 2
+    assert result[0].score >= default[0].score - 1e-6  # the two best of the pool are among the four
+    with pytest.raises(WaldoError, match="pooled_hypotheses"):
+        preset("waldo").replace(**{"pipeline.pooled_hypotheses": 7})  # K = 3: at most 6

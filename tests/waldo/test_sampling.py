@@ -116,3 +116,30 @@ def test_farthest_point_sampling_picks_the_farthest_point_every_step():
         assert idx[k] == int(np.argmax(min_d2))
         min_d2 = np.minimum(min_d2, ((p - p[idx[k]]) ** 2).sum(1))
     assert len(set(idx.tolist())) == 90
+
+
+def test_weighted_farthest_point_sampling_covers_the_high_weight_region_evenly():
+    from waldo.sampling import gumbel_top_k, weighted_farthest_point_sampling
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, size=(3000, 3))
+    weights = np.where(pts[:, 0] > 0.0, 1.0, 0.01)
+    idx = weighted_farthest_point_sampling(pts, weights, 300, np.random.default_rng(1))
+    assert idx.dtype == np.int64 and len(set(idx.tolist())) == 300
+    assert (pts[idx, 0] > 0.0).mean() > 0.95  # low-weight points wait until the rest is 100x denser
+    drawn = gumbel_top_k(weights, 300, np.random.default_rng(1))
+
+    def largest_hole(sample):  # the farthest high-weight point from the sample
+        from scipy.spatial import cKDTree
+
+        return cKDTree(pts[sample]).query(pts[pts[:, 0] > 0.0])[0].max()
+
+    assert largest_hole(idx) < 0.8 * largest_hole(drawn)  # coverage a proportional draw lacks
+    same = weighted_farthest_point_sampling(pts, weights, 300, np.random.default_rng(1))
+    assert np.array_equal(idx, same)
+    flat = weighted_farthest_point_sampling(pts, np.ones(3000), 300, np.random.default_rng(1))
+    assert np.array_equal(flat, farthest_point_sampling(pts, 300, start_index=int(flat[0])))  # equal weights: plain FPS
+    padded = weighted_farthest_point_sampling(pts[:10], weights[:10], 16, np.random.default_rng(1))
+    assert len(padded) == 16 and set(padded.tolist()) == set(range(10))
+    with pytest.raises(WaldoError, match="weights"):
+        weighted_farthest_point_sampling(pts, weights[:5], 10, rng)
