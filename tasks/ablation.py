@@ -6,7 +6,8 @@ mask, unseen objects) with every variant and scores it with the BOP19 errors (pr
 
 * methods: ``waldo``, ``sam6d``, ``vit-ransac`` (and any other ``tasks.methods`` name);
 * K in {1, 2, 4, 8, 16} coarse hypotheses and N in {1, 2, 4, 8} refinement steps (waldo weights);
-* dense sampling dynamic vs uniform (waldo weights);
+* dense sampling dynamic vs uniform, and the dynamic draw by weighted farthest points vs
+  proportional to visibility (waldo weights);
 * pose ranking: the K refined hypotheses ranked the other way than the preset's
   (``pipeline.pose_ranking``: dense confidence or Eq. 3 fit), and the dense SVD weighted the
   other way (``pipeline.svd_weights``: foreground points only or soft on every point);
@@ -67,6 +68,8 @@ def default_variants(methods: tuple[str, ...] = ("waldo", "sam6d", "vit-ransac")
         if n != base.refine_steps:
             out.append(Variant(f"waldo N={n}", "waldo", (("pipeline.refine_steps", n),), group="N"))
     out.append(Variant("waldo uniform sampling", "waldo", (("pipeline.sampling", "uniform"),), group="sampling"))
+    if base.sampling == "dynamic" and base.sampling_method == "fps":  # the paper's draw proportional to visibility
+        out.append(Variant("waldo dynamic, proportional draw", "waldo", (("pipeline.sampling_method", "gumbel"),), group="sampling"))
     other = "confidence" if base.pose_ranking == "fit" else "fit"
     # the confidence ranks refined poses only (the unrefined ones have none)
     ranking = (("pipeline.pose_ranking", other),) + ((("pipeline.refine_guard", False),) if other == "confidence" else ())
@@ -84,6 +87,9 @@ def default_variants(methods: tuple[str, ...] = ("waldo", "sam6d", "vit-ransac")
             "sam6d",
             (
                 ("pipeline.sampling", base.sampling),
+                ("pipeline.sampling_method", base.sampling_method),
+                ("pipeline.visibility_power", base.visibility_power),
+                ("pipeline.visibility_pass", base.visibility_pass),
                 ("pipeline.hypotheses", base.hypotheses),
                 ("pipeline.refine_steps", base.refine_steps),
                 ("pipeline.pose_ranking", base.pose_ranking),

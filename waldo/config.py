@@ -269,11 +269,15 @@ def _waldo() -> WaldoConfig:
     # ranks the model points well, AUC 0.82 on unseen objects, but is too flat for a draw
     # proportional to it): on the seen-object validation set 0.840 against 0.834 (without the
     # guard 0.815 against 0.802); on the untextured validation meshes see waldo.json meta.selection_meshes.
+    # Twelfth session, with the two passes: the dynamic draw is farthest-point sampling with
+    # visibility-weighted distances (power 1), from the tokens of the pass that drew the best
+    # hypothesis: seen objects 0.887, validation meshes 0.725, against 0.877 / 0.713 for the
+    # visibility ** 8 proportional draw and 0.884 / 0.724 for uniform sampling (meta.selection*).
     return WaldoConfig(
         name="waldo", matcher=_ARCH,
         pipeline=PipelineConfig(
             hypotheses=3, refine_steps=1, prior_runs=_PRIOR_RUNS, prior_registration=_PRIOR_REGISTRATION, **_GUARD,
-            **_BUDGET, **_CANDIDATES, visibility_power=8.0,
+            **_BUDGET, **_CANDIDATES, sampling_method="fps", visibility_power=1.0, visibility_pass="best",
         ),
     )
 

@@ -10,7 +10,9 @@ from waldo.errors import WaldoError
 def test_presets_switch_off_the_extensions_for_sam6d():
     w, s = preset("waldo"), preset("sam6d")
     assert (w.pipeline.sampling, w.pipeline.hypotheses, w.matcher.token_layout) == ("dynamic", 3, "separate")
-    assert w.pipeline.visibility_power == 8.0  # a sharpened dynamic draw (sam6d samples uniformly)
+    # the dynamic draw: visibility-weighted farthest points from the winning pass's tokens (sam6d: uniform)
+    assert (w.pipeline.sampling_method, w.pipeline.visibility_power, w.pipeline.visibility_pass) == ("fps", 1.0, "best")
+    assert s.pipeline.pooled_hypotheses == w.pipeline.pooled_hypotheses == 0  # K of the pooled 2K go on
     # the same weighted SVD in both
     svd = ("svd_weights", "svd_correspondence", "svd_trim_iters", "inlier_threshold")
     assert [getattr(w.pipeline, f) for f in svd] == [getattr(s.pipeline, f) for f in svd]

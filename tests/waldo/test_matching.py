@@ -56,7 +56,7 @@ def test_visibility_power_sharpens_a_flat_but_informative_draw():
     visibility = np.where(visible, 0.6, 0.4)
     shares = []
     for power in (1.0, 4.0, 16.0):
-        cfg = preset("waldo").replace(**{"pipeline.visibility_power": power})
+        cfg = preset("waldo").replace(**{"pipeline.visibility_power": power, "pipeline.sampling_method": "gumbel"})
         idx = select_dense(pts, visibility, 500, cfg, np.random.default_rng(1))
         assert len(set(idx.tolist())) == 500
         shares.append(visible[idx].mean())
