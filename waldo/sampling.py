@@ -7,6 +7,8 @@ Index arrays are int64 into the input point set.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -39,6 +41,26 @@ def pad_indices(indices: np.ndarray, n: int, rng: np.random.Generator) -> np.nda
     return np.concatenate([indices, extra])
 
 
+def _squared_distances(points: np.ndarray) -> Callable[[int], np.ndarray]:
+    """A function i -> (N,) squared distances of every point to point i, in one reused buffer
+    (copy it to keep it). One contiguous array per axis and in-place squares: 3-10x faster than
+    ((p - q) ** 2).sum(1) on (N, 3) rows, with the same sums in the same order (dx^2 + dy^2 + dz^2)."""
+    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
+    d2, tmp = np.empty(len(points)), np.empty(len(points))
+
+    def squared_distances_to(i: int) -> np.ndarray:
+        np.subtract(x, x[i], out=d2)
+        np.multiply(d2, d2, out=d2)
+        np.subtract(y, y[i], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        np.add(d2, tmp, out=d2)
+        np.subtract(z, z[i], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        return np.add(d2, tmp, out=d2)
+
+    return squared_distances_to
+
+
 def farthest_point_sampling(
     points: np.ndarray, n: int, rng: np.random.Generator | None = None, start_index: int | None = None
 ) -> np.ndarray:
@@ -56,22 +78,7 @@ def farthest_point_sampling(
         return pad_indices(order, n, rng if rng is not None else np.random.default_rng(0))
     if start_index is None:
         start_index = int(rng.integers(N)) if rng is not None else 0
-    # one contiguous array per axis and in-place squares: 3-10x faster than ((p - q) ** 2).sum(1) on
-    # (N, 3) rows, with the same sums in the same order (dx^2 + dy^2 + dz^2), so the same samples
-    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
-    d2 = np.empty(N)
-    tmp = np.empty(N)
-
-    def squared_distances_to(i: int) -> np.ndarray:
-        np.subtract(x, x[i], out=d2)
-        np.multiply(d2, d2, out=d2)
-        np.subtract(y, y[i], out=tmp)
-        np.multiply(tmp, tmp, out=tmp)
-        np.add(d2, tmp, out=d2)
-        np.subtract(z, z[i], out=tmp)
-        np.multiply(tmp, tmp, out=tmp)
-        return np.add(d2, tmp, out=d2)
-
+    squared_distances_to = _squared_distances(points)
     chosen = np.empty(n, dtype=np.int64)
     chosen[0] = start_index
     min_d2 = squared_distances_to(start_index).copy()
@@ -102,19 +109,8 @@ def weighted_farthest_point_sampling(
     if N <= n:
         return pad_indices(np.arange(N, dtype=np.int64), n, rng)
     w2 = (w / w.max()) ** 2  # the criterion on squared distances
-    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
-    d2, tmp, score = np.empty(N), np.empty(N), np.empty(N)
-
-    def squared_distances_to(i: int) -> np.ndarray:  # as farthest_point_sampling, per axis in place
-        np.subtract(x, x[i], out=d2)
-        np.multiply(d2, d2, out=d2)
-        np.subtract(y, y[i], out=tmp)
-        np.multiply(tmp, tmp, out=tmp)
-        np.add(d2, tmp, out=d2)
-        np.subtract(z, z[i], out=tmp)
-        np.multiply(tmp, tmp, out=tmp)
-        return np.add(d2, tmp, out=d2)
-
+    squared_distances_to = _squared_distances(points)
+    score = np.empty(N)
     chosen = np.empty(n, dtype=np.int64)
     chosen[0] = int(rng.choice(N, p=w / w.sum()))
     min_d2 = squared_distances_to(int(chosen[0])).copy()
