@@ -198,10 +198,17 @@ def report(paths: list[str]) -> None:
                     refined_share[rule].append(rec["K"] <= idx < 2 * rec["K"])
             print(f"\n{path} {name}: {len(records)} targets")
             print("| rule | UAR | low-5 deciles | share refined |\n|---|---|---|---|")
-            for rule, decs in by_rule.items():
-                per = [float(np.mean(v)) for _, v in sorted(decs.items())]
-                low = [float(np.mean(decs[d])) for d in range(5) if d in decs]
-                print(f"| {rule} | {np.mean(per):.3f} | {np.mean(low):.3f} | {np.mean(refined_share[rule]):.2f} |")
+            for rule, (uar, low) in uar_by_rule(by_rule).items():
+                print(f"| {rule} | {uar:.3f} | {low:.3f} | {np.mean(refined_share[rule]):.2f} |")
+
+
+def uar_by_rule(by_rule: dict) -> dict[str, tuple[float, float]]:
+    """rule -> (UAR, mean over the five lowest deciles) of {rule: {decile: [correctness, ...]}}."""
+    out = {}
+    for rule, decs in by_rule.items():
+        per = [float(np.mean(v)) for _, v in sorted(decs.items())]
+        out[rule] = (float(np.mean(per)), float(np.mean([np.mean(decs[d]) for d in range(5) if d in decs])))
+    return out
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import pickle
 
 import numpy as np
 import trimesh
+from guard_probe import uar_by_rule  # this folder is on sys.path when the probe runs as a script
 from scipy.spatial import cKDTree
 
 from sim_scenes.bop import BopDataset
@@ -104,10 +105,8 @@ def main(specs):
                     by_rule[rule][dec].append(correct[int(np.argmax(s))])
             print(f"\n{path} {name}: {len(records)} targets")
             print("| rule | UAR | low-5 |\n|---|---|---|")
-            for rule, decs in by_rule.items():
-                per = [float(np.mean(v)) for _, v in sorted(decs.items())]
-                low = [float(np.mean(decs[k])) for k in range(5) if k in decs]
-                print(f"| {rule} | {np.mean(per):.3f} | {np.mean(low):.3f} |")
+            for rule, (uar, low) in uar_by_rule(by_rule).items():
+                print(f"| {rule} | {uar:.3f} | {low:.3f} |")
 
 
 if __name__ == "__main__":
