@@ -160,8 +160,8 @@ class PipelineConfig:
     # A second coarse pass with the registration prior withheld (networks with
     # matcher.registration_prior; without one, or when the prior fails, the one pass is already
     # prior-free and this does nothing): the network's own assignment, read as for an observation whose
-    # prior failed. Each pass draws K hypotheses and the K of the 2K that fit the observed cloud best
-    # (Eq. 3 against the whole model cloud) go on to the dense stage. The prior-guided pass's
+    # prior failed. Each pass draws K hypotheses and the best of the 2K by the fit score (K of them,
+    # or ``pooled_hypotheses``) go on to the dense stage. The prior-guided pass's
     # hypotheses all sit near the prior's pose, so when the prior is wrong every candidate is
     # (waldo/train/README.md, "Eleventh session").
     prior_free_pass: bool = False

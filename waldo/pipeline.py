@@ -254,13 +254,15 @@ class WaldoEstimator:
                 observation.depth_m, observation.K, observation.mask, tolerance_mm,
             )
 
-        def fit(R_: torch.Tensor, t_: torch.Tensor) -> torch.Tensor:
+        def fit(R_: torch.Tensor, t_: torch.Tensor, consistency_: np.ndarray | None = None) -> torch.Tensor:
             """Eq. 3 on every observed point against the whole model cloud; with fit_score
-            "eq3_depth", times the squared depth consistency."""
+            "eq3_depth", times the squared depth consistency (``consistency_`` when the caller
+            already has it)."""
             R_c, t_c = R_.float().cpu(), t_.float().cpu()
             score = eq3_scores(R_c, t_c, obs_pts_t, mdl_pts_t, tree=prepared.tree)
             if p.fit_score == "eq3_depth":
-                score = score * torch.as_tensor(consistency(R_c, t_c), dtype=score.dtype) ** 2
+                c = consistency(R_c, t_c) if consistency_ is None else consistency_
+                score = score * torch.as_tensor(c, dtype=score.dtype) ** 2
             return score
 
         def coarse_pass(prior_: RegistrationPrior | None) -> torch.Tensor:
@@ -296,10 +298,10 @@ class WaldoEstimator:
         tokens = coarse  # the assignment whose occlusion tokens drive dynamic sampling
         coarse_fit = None  # the hypotheses' fit scores, when pooling computed them
         if p.prior_free_pass and prior is not None and prior.found:
-            coarse_fit = fit(hyp.R, hyp.t)
-            best = int(torch.argmax(coarse_fit))
+            agreement = consistency(hyp.R.float(), hyp.t.float())  # once: the fit and the skip gate read it
+            coarse_fit = fit(hyp.R, hyp.t, agreement)
             # the second pass is skipped when the first pass's best pose already agrees with the depth map
-            if consistency(hyp.R[best : best + 1], hyp.t[best : best + 1])[0] <= p.prior_free_skip_above:
+            if agreement[int(torch.argmax(coarse_fit))] <= p.prior_free_skip_above:
                 t1 = time.perf_counter()
                 coarse_free = coarse_pass(NO_PRIOR)
                 timings["coarse_prior_free"] = time.perf_counter() - t1

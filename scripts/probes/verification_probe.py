@@ -19,7 +19,7 @@ import pickle
 
 import numpy as np
 import trimesh
-from guard_probe import uar_by_rule  # this folder is on sys.path when the probe runs as a script
+from guard_probe import _nn, uar_by_rule  # this folder is on sys.path when the probe runs as a script
 from scipy.spatial import cKDTree
 
 from sim_scenes.bop import BopDataset
@@ -51,16 +51,14 @@ def features(rec, ds, meshes):
         mesh = ds.model_mesh(obj_id)
         cloud_mm = rec["cloud"] * rec["scale"]
         dense, tri = trimesh.sample.sample_surface(mesh, 200_000, seed=0)  # nearest dense sample's face
-        meshes[obj_id] = (cloud_mm, mesh.face_normals[tri[cKDTree(dense).query(cloud_mm)[1]]], mesh)
-    cloud_mm, normals, mesh = meshes[obj_id]
+        meshes[obj_id] = (cloud_mm, mesh.face_normals[tri[cKDTree(dense).query(cloud_mm)[1]]])
+    cloud_mm, normals = meshes[obj_id]
     R = np.concatenate([rec["R"], rec["prior_R"], rec["free_R"]])
     t = np.concatenate([rec["t"], rec["prior_t"], rec["free_t"]])
     correct = np.concatenate([rec["correct"], rec["prior_correct"], rec["free_correct"]])
     t_mm = t * rec["scale"] + rec["centre"]
     # Eq. 3 and inlier shares from the observed cloud (normalised units)
-    tree = cKDTree(rec["cloud"])
-    in_model = np.einsum("hnj,hjk->hnk", rec["obs_pts"][None] - t[:, None], R)
-    d = tree.query(in_model.reshape(-1, 3), k=1)[0].reshape(len(R), -1)
+    d = _nn(rec, R, t)
     tol = consistency_tolerance_mm(2 * rec["scale"])
     f = {"eq3": d.shape[1] / d.sum(axis=1).clip(1e-9)}
     for tau in (0.03, 0.06):
