@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,6 +62,19 @@ __all__ = ["AssignmentOverride", "AssignmentQuery", "PreparedModel", "WaldoEstim
 
 logger = logging.getLogger(__name__)
 
+
+
+@contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op thread count set to at most ``n`` for the block, then restored."""
+    before = torch.get_num_threads()
+    if n < before:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
 
 
 @dataclass(frozen=True)
@@ -223,18 +237,6 @@ class WaldoEstimator:
             t1 = time.perf_counter()
             return observation_prior(obs, model, cfg, rng), time.perf_counter() - t1
 
-        # The prior's Open3D registration runs on one core (reproducible RANSAC) and releases the
-        # GIL: it overlaps the image backbone instead of leaving the other core idle. Nothing
-        # else touches ``rng`` until it is joined, so the draws stay in the same order.
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            prior_job = pool.submit(timed_prior)
-            t0 = time.perf_counter()
-            emb_o = embed_observation(self.net, obs, self.device)
-            timings["backbone"] = time.perf_counter() - t0
-            prior, prior_s = prior_job.result()
-        if prior is not None:
-            timings["prior"] = prior_s  # overlapped with the backbone: the stages sum to more than total
-
         dev = self.device
         mdl = prepared.cloud
         mdl_ci = prepared.coarse_idx
@@ -242,6 +244,24 @@ class WaldoEstimator:
         pts_mc = torch.as_tensor(mdl.points[mdl_ci], device=dev)
         obs_nrm_c = torch.as_tensor(obs.normals[obs_ci], device=dev)[None]
         mdl_nrm_c = torch.as_tensor(mdl.normals[mdl_ci], device=dev)[None]
+        # The prior's Open3D registration runs on one core (reproducible RANSAC) in a thread beside
+        # the image backbone (torch's kernels release the GIL). Nothing else touches ``rng`` until
+        # it is joined, so the draws stay in the same order. Meanwhile torch leaves that core to
+        # the prior: on 2 cores a second torch thread only contends with it (backbone 51 -> 36 ms,
+        # backbone + prior 104 -> 90 ms), and the results are the same bit for bit.
+        threads = torch.get_num_threads() - 1 if cfg.matcher.registration_prior else torch.get_num_threads()
+        with ThreadPoolExecutor(max_workers=1) as pool, _torch_threads(max(1, threads)):
+            prior_job = pool.submit(timed_prior)
+            t0 = time.perf_counter()
+            emb_o = embed_observation(self.net, obs, self.device)
+            timings["backbone"] = time.perf_counter() - t0
+            # the observed side's geometric embedding, shared by both coarse passes (an override
+            # needs none); it needs no prior, so it fills the wait for one
+            geo_o = None if self.assignment_override is not None else self.net.coarse_geometry(pts_oc[None], obs_nrm_c)
+            prior, prior_s = prior_job.result()
+        if prior is not None:
+            timings["prior"] = prior_s  # overlapped with the backbone: the stages sum to more than total
+
         obs_pts_t, mdl_pts_t = torch.as_tensor(obs.points), torch.as_tensor(mdl.points)
         mdl_pts_mm = mdl.points.astype(np.float64) * mdl.radius_mm
         tolerance_mm = consistency_tolerance_mm(model.diameter_mm)
@@ -287,8 +307,6 @@ class WaldoEstimator:
             )
 
         t0 = time.perf_counter()
-        # the observed side's geometric embedding, shared by both coarse passes (an override needs none)
-        geo_o = None if self.assignment_override is not None else self.net.coarse_geometry(pts_oc[None], obs_nrm_c)
         coarse = coarse_pass(prior)
         timings["coarse"] = time.perf_counter() - t0
 

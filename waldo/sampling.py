@@ -7,8 +7,6 @@ Index arrays are int64 into the input point set.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -41,24 +39,13 @@ def pad_indices(indices: np.ndarray, n: int, rng: np.random.Generator) -> np.nda
     return np.concatenate([indices, extra])
 
 
-def _squared_distances(points: np.ndarray) -> Callable[[int], np.ndarray]:
-    """A function i -> (N,) squared distances of every point to point i, in one reused buffer
-    (copy it to keep it). One contiguous array per axis and in-place squares: 3-10x faster than
-    ((p - q) ** 2).sum(1) on (N, 3) rows, with the same sums in the same order (dx^2 + dy^2 + dz^2)."""
-    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
-    d2, tmp = np.empty(len(points)), np.empty(len(points))
+def _run_fps(points: np.ndarray, w2: np.ndarray | None, first: int, n: int) -> np.ndarray:
+    from waldo._fps import fps_kernel  # compiled by numba on first use (~0.7 s; cached on disk after)
 
-    def squared_distances_to(i: int) -> np.ndarray:
-        np.subtract(x, x[i], out=d2)
-        np.multiply(d2, d2, out=d2)
-        np.subtract(y, y[i], out=tmp)
-        np.multiply(tmp, tmp, out=tmp)
-        np.add(d2, tmp, out=d2)
-        np.subtract(z, z[i], out=tmp)
-        np.multiply(tmp, tmp, out=tmp)
-        return np.add(d2, tmp, out=d2)
-
-    return squared_distances_to
+    x, y, z = (np.ascontiguousarray(points[:, k], dtype=np.float64) for k in range(3))
+    chosen = np.empty(n, dtype=np.int64)
+    fps_kernel(x, y, z, np.empty(0) if w2 is None else np.ascontiguousarray(w2, dtype=np.float64), int(first), chosen)
+    return chosen
 
 
 def farthest_point_sampling(
@@ -68,6 +55,7 @@ def farthest_point_sampling(
 
     Starts at ``start_index``, or at a point drawn from ``rng``, or at index 0. When N < n all
     points are returned followed by random repeats (``pad_indices``), so the output size is fixed.
+    Ties go to the lowest index.
     """
     points = np.asarray(points, dtype=np.float64)
     N = len(points)
@@ -78,15 +66,7 @@ def farthest_point_sampling(
         return pad_indices(order, n, rng if rng is not None else np.random.default_rng(0))
     if start_index is None:
         start_index = int(rng.integers(N)) if rng is not None else 0
-    squared_distances_to = _squared_distances(points)
-    chosen = np.empty(n, dtype=np.int64)
-    chosen[0] = start_index
-    min_d2 = squared_distances_to(start_index).copy()
-    for i in range(1, n):
-        nxt = int(np.argmax(min_d2))
-        chosen[i] = nxt
-        np.minimum(min_d2, squared_distances_to(nxt), out=min_d2)
-    return chosen
+    return _run_fps(points, None, start_index, n)
 
 
 def weighted_farthest_point_sampling(
@@ -109,16 +89,8 @@ def weighted_farthest_point_sampling(
     if N <= n:
         return pad_indices(np.arange(N, dtype=np.int64), n, rng)
     w2 = (w / w.max()) ** 2  # the criterion on squared distances
-    squared_distances_to = _squared_distances(points)
-    score = np.empty(N)
-    chosen = np.empty(n, dtype=np.int64)
-    chosen[0] = int(rng.choice(N, p=w / w.sum()))
-    min_d2 = squared_distances_to(int(chosen[0])).copy()
-    for i in range(1, n):
-        nxt = int(np.argmax(np.multiply(min_d2, w2, out=score)))
-        chosen[i] = nxt
-        np.minimum(min_d2, squared_distances_to(nxt), out=min_d2)
-    return chosen
+    first = int(rng.choice(N, p=w / w.sum()))
+    return _run_fps(points, w2, first, n)
 
 
 def _check_probs(probs: np.ndarray) -> np.ndarray:

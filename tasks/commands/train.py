@@ -66,6 +66,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--frames-reuse", type=int, default=1, metavar="R",
         help="samples drawn from one generated scene (default 1; the shipped weights used 2)",
     )
+    parser.add_argument(
+        "--withhold-prior", type=float, default=0.0, metavar="P",
+        help="share of samples trained without their registration prior, as the estimator's prior-free coarse pass sees them (default 0)",
+    )
     parser.add_argument("--lr", type=float, default=3e-4, help="AdamW learning rate after warm-up (default 3e-4)")
     parser.add_argument(
         "--prior-lr-mult", type=float, default=1.0, metavar="M",
@@ -327,7 +331,8 @@ def _run(args: argparse.Namespace) -> int:
         validate_every=args.validate_every,
         workers=args.workers,
         torch_threads=args.threads,
-        data=DataConfig(batch_size=args.batch, n_template_pairs=args.template_pairs, frames_reuse=args.frames_reuse),
+        data=DataConfig(batch_size=args.batch, n_template_pairs=args.template_pairs, frames_reuse=args.frames_reuse,
+                        p_withhold_prior=args.withhold_prior),
         augment=AugmentConfig.preset(args.augment or args.preset),
         loss=LossConfig(match_weight=args.match_loss),
     )

@@ -143,3 +143,29 @@ def test_weighted_farthest_point_sampling_covers_the_high_weight_region_evenly()
     assert len(padded) == 16 and set(padded.tolist()) == set(range(10))
     with pytest.raises(WaldoError, match="weights"):
         weighted_farthest_point_sampling(pts, weights[:5], 10, rng)
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_farthest_point_samples_follow_the_definition_with_ties_and_duplicates(weighted):
+    # coordinates on a coarse grid: many equal distances and repeated points, where the compiled
+    # loop must still break ties by the lowest index, as numpy's argmax does
+    from waldo.sampling import weighted_farthest_point_sampling
+
+    rng = np.random.default_rng(2)
+    pts = np.round(rng.normal(size=(900, 3)), 1)
+    pts[::7] = pts[0]
+    w = np.round(rng.random(900), 1) + 0.05
+    if weighted:
+        idx = weighted_farthest_point_sampling(pts, w, 200, np.random.default_rng(5))
+    else:
+        idx = farthest_point_sampling(pts, 200, np.random.default_rng(5))
+    w2 = (w / w.max()) ** 2 if weighted else np.ones(900)
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+
+    def d2(i):
+        return (x - x[i]) ** 2 + (y - y[i]) ** 2 + (z - z[i]) ** 2
+
+    min_d2 = d2(idx[0])
+    for k in range(1, len(idx)):
+        assert idx[k] == int(np.argmax(min_d2 * w2)), k
+        min_d2 = np.minimum(min_d2, d2(idx[k]))

@@ -82,3 +82,17 @@ def test_data_config_errors():
         DataConfig(batch_size=0)
     with pytest.raises(ConfigError, match="n_template_pairs"):
         DataConfig(n_template_pairs=0)
+
+
+def test_withheld_priors_are_drawn_per_sample_and_leave_the_rest_alone(world):
+    cfg, aug = tiny_config(), AugmentConfig.preset("sam6d")
+    plain = [make_batch(world, k, 3, cfg, DATA, aug) for k in range(2)]
+    assert all(s.prior is not None for b in plain for s in b.samples)
+    every = DataConfig(batch_size=3, n_template_pairs=2, frames_reuse=2, p_withhold_prior=1.0)
+    for k in range(2):
+        withheld = make_batch(world, k, 3, cfg, every, aug)
+        assert all(s.prior is not None and not s.prior.found for s in withheld.samples)
+        for x, y in zip(plain[k].samples, withheld.samples, strict=True):  # same clouds: only the prior goes
+            assert np.array_equal(x.obs.points, y.obs.points) and np.array_equal(x.model.points, y.model.points)
+    with pytest.raises(ConfigError, match="p_withhold_prior"):
+        DataConfig(p_withhold_prior=1.5)

@@ -23,6 +23,7 @@ GT pose plus noise.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import multiprocessing
@@ -45,6 +46,7 @@ from waldo.augment import (
 from waldo.config import WaldoConfig
 from waldo.errors import ConfigError, WaldoError
 from waldo.matching import TrainingSample, build_training_sample
+from waldo.prior import NO_PRIOR
 from waldo.train.loss import symmetry_transforms
 from waldo.types import ObjectModel, Observation
 
@@ -77,12 +79,18 @@ class DataConfig:
     init_rot_max_deg: float = 30.0
     init_t_sigma: float = 0.08  # and shifted by N(0, sigma) radii per axis
     max_attempts: int = 8  # replacement frames tried before giving up on a sample
+    # share of samples whose registration prior is withheld (the network reads NO_PRIOR, as in the
+    # estimator's prior-free coarse pass and where the prior fails); 0 draws nothing, so batches of
+    # earlier runs are unchanged
+    p_withhold_prior: float = 0.0
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.frames_reuse < 1 or self.max_attempts < 1:
             raise ConfigError("DataConfig.batch_size, frames_reuse and max_attempts must be >= 1")
         if not 0.0 <= self.p_target <= 1.0:
             raise ConfigError(f"DataConfig.p_target={self.p_target}; pass a probability in [0, 1]")
+        if not 0.0 <= self.p_withhold_prior <= 1.0:
+            raise ConfigError(f"DataConfig.p_withhold_prior={self.p_withhold_prior}; pass a probability in [0, 1]")
         if self.n_template_pairs is not None and self.n_template_pairs < 1:
             raise ConfigError(f"DataConfig.n_template_pairs={self.n_template_pairs}; pass >= 1 or None (all)")
         if self.init_rot_sigma_deg < 0 or self.init_t_sigma < 0 or self.init_rot_max_deg < 0:
@@ -173,6 +181,8 @@ def _one_sample(
             applied = ()
         if sample is None:
             continue
+        if data_cfg.p_withhold_prior > 0 and sample.prior is not None and rng.random() < data_cfg.p_withhold_prior:
+            sample = dataclasses.replace(sample, prior=NO_PRIOR)
         discrete, continuous = world.symmetries(int(inst.obj_id))
         sym = symmetry_transforms(discrete, continuous, model.radius_mm)
         R0, t0 = noisy_pose(

@@ -77,7 +77,8 @@ def build_validation_set(
     """``size`` samples of ``world`` without augmentation, a pure function of (world, seed)."""
     if size < 1:
         raise ConfigError(f"validation set {name!r}: size must be >= 1, got {size}")
-    cfg = dataclasses.replace(data_cfg, batch_size=chunk, frames_reuse=1)
+    # every sample keeps its prior: the figures stay comparable across runs that withhold it in training
+    cfg = dataclasses.replace(data_cfg, batch_size=chunk, frames_reuse=1, p_withhold_prior=0.0)
     aug = AugmentConfig.preset("none")
     samples, init_R, init_t, syms = [], [], [], []
     for step in range(math.ceil(size / chunk)):
