@@ -91,6 +91,23 @@ def test_same_seed_same_output_regardless_of_order(box_scene):
         np.testing.assert_array_equal(x.t_cam_obj_mm, y.t_cam_obj_mm)
 
 
+def test_the_estimate_does_not_depend_on_torch_threads_and_leaves_them_as_they_were(box_scene):
+    # the backbone runs on one thread fewer beside the prior's thread; the poses must not notice
+    est = WaldoEstimator(with_tiny_backbone(preset("waldo")), weights="random", seed=4)
+    before = torch.get_num_threads()
+    try:
+        out = {}
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            out[n] = est.estimate(box_scene.observation, box_scene.model)
+            assert torch.get_num_threads() == n
+    finally:
+        torch.set_num_threads(before)
+    for x, y in zip(out[1], out[2], strict=True):
+        np.testing.assert_array_equal(x.R_cam_obj, y.R_cam_obj)
+        np.testing.assert_array_equal(x.t_cam_obj_mm, y.t_cam_obj_mm)
+
+
 def test_tiny_empty_and_depthless_masks(box_scene, estimators):
     est = estimators["sam6d"]
     obs = box_scene.observation
