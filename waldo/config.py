@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -154,6 +155,12 @@ class PipelineConfig:
     # settings: FPFH radius 0.8 on a 0.1 grid, a fine ICP on a 0.03 cloud against the whole model).
     # Training-free, so it can change without retraining: the network reads the pose, not how it was found.
     prior_registration: str = "compact"
+    # The observed normals the prior's FPFH reads: "depth" (the depth map's central differences,
+    # which every other stage reads too) or "pca" (a plane fitted to the neighbours of each point
+    # within prior_normal_radius, in radius units, at most 30 of them, oriented to the camera):
+    # one-pixel differences pass the depth map's noise straight into the normals FPFH reads.
+    prior_normals: Literal["depth", "pca"] = "depth"
+    prior_normal_radius: float = 0.15
     # The prior's own (ICP-refined) pose joins the K coarse hypotheses as one more (networks with
     # matcher.registration_prior): the dense stage refines it like the others and the ranking decides.
     prior_hypothesis: bool = False
@@ -402,6 +409,10 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError(f"pipeline.visibility_power={p.visibility_power} must be > 0 (1 = sample proportional to visibility)")
     if p.prior_runs < 1:
         raise WaldoError(f"pipeline.prior_runs={p.prior_runs} must be >= 1")
+    if p.prior_normals not in ("depth", "pca"):
+        raise WaldoError(f"pipeline.prior_normals={p.prior_normals!r}; expected 'depth' or 'pca'")
+    if not (math.isfinite(p.prior_normal_radius) and p.prior_normal_radius > 0):
+        raise WaldoError(f"pipeline.prior_normal_radius={p.prior_normal_radius!r}; pass a positive length in object radii")
     if p.prior_registration not in REGISTRATIONS:
         raise WaldoError(f"pipeline.prior_registration={p.prior_registration!r}; expected one of {sorted(REGISTRATIONS)}")
     if len(m.sa_radii) != len(m.sa_samples):

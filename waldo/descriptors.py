@@ -33,7 +33,8 @@ from waldo.identity_cache import IdentityCache
 from waldo.types import ObjectModel
 
 __all__ = [
-    "FPFH_BINS", "descriptor_dim", "fpfh_descriptors", "model_descriptors", "open3d_cloud", "open3d_threads", "voxel_fpfh",
+    "FPFH_BINS", "descriptor_dim", "fitted_normals", "fpfh_descriptors", "model_descriptors", "open3d_cloud", "open3d_threads",
+    "voxel_fpfh",
 ]
 
 FPFH_BINS = 33
@@ -134,3 +135,21 @@ def model_descriptors(model: ObjectModel, radii: tuple[float, ...]) -> np.ndarra
         model.points_mm, lambda: fpfh_descriptors(model.points_mm / model.radius_mm, model.normals, tuple(radii)),
         tag=tuple(radii),
     )
+
+
+def fitted_normals(points: np.ndarray, viewpoint: np.ndarray, radius: float, max_neighbours: int = 30) -> np.ndarray:
+    """(N, 3) float32 unit normals of a cloud from a plane fitted to each point's neighbours (Open3D:
+    at most ``max_neighbours`` within ``radius``, the same units as ``points``), oriented towards
+    ``viewpoint`` (3,), the camera. Smoother than one-pixel differences of a noisy depth map."""
+    import open3d as o3d
+
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
+        raise ObservationError(f"fitted_normals needs finite points of shape (N, 3); got {pts.shape}")
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    with open3d_threads(1):
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius), max_nn=int(max_neighbours)))
+    normals = np.asarray(cloud.normals)
+    away = ((pts - np.asarray(viewpoint, dtype=np.float64)) * normals).sum(axis=1) > 0
+    normals[away] *= -1.0
+    return normals.astype(np.float32)

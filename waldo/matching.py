@@ -29,7 +29,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from waldo.config import WaldoConfig
-from waldo.descriptors import fpfh_descriptors, model_descriptors
+from waldo.descriptors import fitted_normals, fpfh_descriptors, model_descriptors
 from waldo.errors import ObservationError
 from waldo.geometry import ball_query
 from waldo.hypotheses import token_probabilities
@@ -316,10 +316,13 @@ def observation_prior(
     when the config's network reads none. The RANSAC seed is drawn from ``rng``."""
     if not config.matcher.registration_prior:
         return None
+    p = config.pipeline
     ref_pts, ref_nrm = model_reference(model)
     seed = int(rng.integers(2**31 - 1))
-    settings = REGISTRATIONS[config.pipeline.prior_registration]
-    return registration_prior(obs.points, obs.normals, ref_pts, ref_nrm, config.pipeline.prior_runs, seed, settings)
+    normals = obs.normals
+    if p.prior_normals == "pca":  # the camera sits at the origin of the camera frame: -centroid / radius here
+        normals = fitted_normals(obs.points, -np.asarray(obs.centroid_mm, dtype=np.float64) / obs.radius_mm, p.prior_normal_radius)
+    return registration_prior(obs.points, normals, ref_pts, ref_nrm, p.prior_runs, seed, REGISTRATIONS[p.prior_registration])
 
 
 def coarse_prior_features(

@@ -48,3 +48,7 @@ def test_bad_configs_name_the_problem(tmp_path):
         config_from_dict({"pipeline": {"sampling": "random"}})
     with pytest.raises(WaldoError, match="does not exist"):
         load_config(tmp_path / "missing.yaml")
+    with pytest.raises(WaldoError, match="prior_normals"):
+        preset("waldo").replace(**{"pipeline.prior_normals": "smooth"})
+    with pytest.raises(WaldoError, match="prior_normal_radius"):
+        preset("waldo").replace(**{"pipeline.prior_normal_radius": 0.0})

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from waldo.descriptors import descriptor_dim, fpfh_descriptors, model_descriptors
+from waldo.descriptors import descriptor_dim, fitted_normals, fpfh_descriptors, model_descriptors
 from waldo.errors import ObservationError
 from waldo.geometry import random_rotation
 
@@ -62,3 +62,17 @@ def test_model_descriptors_are_cached_per_object(box_scene):
     assert a.shape == (len(model.points_mm), 66)
     assert model_descriptors(model, (0.2, 0.4)) is a
     assert model_descriptors(model, (0.3,)).shape[1] == 33
+
+
+def test_fitted_normals_smooth_a_noisy_plane_and_face_the_camera():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-1, 1, size=(2000, 2))
+    pts = np.column_stack([xy, 3.0 + rng.normal(0, 0.01, 2000)])  # a plane 3 units in front of the camera
+    n = fitted_normals(pts, np.zeros(3), radius=0.15)
+    assert n.shape == (2000, 3) and n.dtype == np.float32
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+    assert np.median(n[:, 2]) < -0.99  # towards the camera at the origin, within ~8 degrees
+    behind = fitted_normals(pts, np.array([0.0, 0.0, 6.0]), radius=0.15)
+    assert np.median(behind[:, 2]) > 0.99  # the same plane seen from the other side
+    with pytest.raises(ObservationError, match="finite"):
+        fitted_normals(np.full((5, 3), np.nan), np.zeros(3), radius=0.15)
