@@ -59,10 +59,10 @@ def test_every_registration_recipe_recovers_the_pose(box_scene, sample, recipe):
 def test_the_prior_on_fitted_normals_recovers_the_pose_and_differs_from_the_depth_normals_one(box_scene, sample):
     from waldo.matching import observation_prior
 
-    assert preset("waldo").pipeline.prior_normals == preset("sam6d").pipeline.prior_normals == "pca"
-    depth_normals = preset("waldo").replace(**{"pipeline.prior_normals": "depth"})
-    fitted = observation_prior(sample.obs, box_scene.model, preset("waldo"), np.random.default_rng(3))
-    plain = observation_prior(sample.obs, box_scene.model, depth_normals, np.random.default_rng(3))
+    assert preset("waldo").pipeline.prior_normals == preset("sam6d").pipeline.prior_normals == "depth"
+    pca = preset("waldo").replace(**{"pipeline.prior_normals": "pca", "pipeline.prior_normal_radius": 0.25})
+    fitted = observation_prior(sample.obs, box_scene.model, pca, np.random.default_rng(3))
+    plain = observation_prior(sample.obs, box_scene.model, preset("waldo"), np.random.default_rng(3))
     assert fitted.found and min(_angle_deg(fitted.R, sample.R_gt @ S) for S in _BOX_SYMS) < 15.0
     assert np.linalg.norm(fitted.t - sample.t_gt) < 0.15
     assert not np.array_equal(fitted.R, plain.R)  # the same seed, other normals: another registration
