@@ -77,6 +77,7 @@ class ImageRequest:
     visibility: tuple[float, float] | None
     seed: int
     attempt: int = 0  # > 0: a retry with a seed derived from the first attempt's
+    target: str | None = None  # this image's occlusion target (None: the scene config's own choice)
 
 
 @dataclass(frozen=True)
@@ -126,11 +127,14 @@ def _check_band(band: Sequence[float], label: object) -> tuple[float, float]:
 
 
 def plan_requests(
-    bands: Sequence[tuple[float, float] | None], count_per_band: int, seed: int, scene_id: int = 1
+    bands: Sequence[tuple[float, float] | None], count_per_band: int, seed: int, scene_id: int = 1,
+    targets: Sequence[str] = (),
 ) -> tuple[ImageRequest, ...]:
     """``count_per_band`` images per band, band-major: band 0 gets im_ids 0..N-1, band 1 the next N...
 
-    A band of None asks for an image with no occlusion control.
+    A band of None asks for an image with no occlusion control. ``targets``: with two or more
+    objects, image ``im_id`` takes ``targets[im_id % len(targets)]`` as its occlusion target, so
+    every object is a target about equally often (with one or none, the scene config decides).
     """
     if not isinstance(count_per_band, int) or count_per_band <= 0:
         raise OcclusionRequestError(f"count={count_per_band!r}: ask for at least one image per band (e.g. --count 10)")
@@ -143,12 +147,19 @@ def plan_requests(
     for band_index, band in enumerate(checked):
         for k in range(count_per_band):
             im_id = band_index * count_per_band + k
-            requests.append(ImageRequest(scene_id=scene_id, im_id=im_id, visibility=band, seed=image_seed(seed, im_id)))
+            target = targets[im_id % len(targets)] if len(targets) > 1 else None
+            requests.append(
+                ImageRequest(scene_id=scene_id, im_id=im_id, visibility=band, seed=image_seed(seed, im_id), target=target)
+            )
     return tuple(requests)
 
 
 def _plan_digest(requests: Sequence[ImageRequest]) -> str:
-    rows = [[r.scene_id, r.im_id, None if r.visibility is None else list(r.visibility), r.seed] for r in requests]
+    # the target joins a row only when the plan sets one, so earlier single-target plans keep their digest
+    rows = [
+        [r.scene_id, r.im_id, None if r.visibility is None else list(r.visibility), r.seed, *([r.target] if r.target else [])]
+        for r in requests
+    ]
     return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
 
 
@@ -482,6 +493,8 @@ class SceneWorker:
     def render(self, request: ImageRequest) -> Frame:
         """The Frame of one attempt of a request (no retries, not encoded)."""
         config = dataclasses.replace(self.spec.scene_config, visibility=request.visibility, seed=request.seed)
+        if request.target is not None:  # this image's occlusion target; the other listed objects need not appear
+            config = dataclasses.replace(config, targets=(request.target,))
         return self.generator.generate(config)
 
     def run(self, request: ImageRequest) -> RenderedImage:

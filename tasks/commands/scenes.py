@@ -128,7 +128,6 @@ def _run(args: argparse.Namespace) -> int:
 
         where = "is a file" if blocker == out else f"lies under {blocker}, which is a file"
         raise BopFormatError(f"--out {out} {where}; a dataset is a folder: choose a new or existing folder")
-    requests = plan_requests(bands, args.count, args.seed)
 
     from sim_scenes.bop import ModelEntry
     from sim_scenes.dataset import ImageRequest, RenderedImage, SceneWorker, SceneWorkerSpec, generate_dataset
@@ -146,7 +145,10 @@ def _run(args: argparse.Namespace) -> int:
         targets = [m["name"] for m in meshes]
     else:
         targets = None
-    base = _scene_config(args, targets)
+    # several target objects: each image takes one of them in turn as its occlusion target
+    # (plan_requests); a single one is the scene config's target
+    requests = plan_requests(bands, args.count, args.seed, targets=targets or ())
+    base = _scene_config(args, targets if targets is None or len(targets) == 1 else None)
     resolved: dict[str, Any] = {
         "command": "scenes",
         "bands": [list(b) for b in bands],
@@ -155,6 +157,8 @@ def _run(args: argparse.Namespace) -> int:
         "meshes": meshes,
         "scene_config": json.loads(base.to_json()),
     }
+    if targets is not None and len(targets) > 1:  # (absent otherwise, so earlier datasets still resume)
+        resolved["targets_in_turn"] = targets
 
     def model_for(obj_id: int) -> ModelEntry:
         asset = library.get(obj_id)

@@ -38,6 +38,14 @@ def test_plan_is_band_major_with_stable_distinct_seeds():
     assert len(plan_requests(DECILE_BANDS, 1, seed=0)) == 10 and DECILE_BANDS[-1] == (0.9, 1.0)
 
 
+def test_several_targets_take_turns_and_one_target_leaves_the_plan_as_it_was():
+    plan = plan_requests(BANDS, 2, seed=5, targets=("mug", "can", "box"))
+    assert [r.target for r in plan] == ["mug", "can", "box", "mug", "can", "box"]
+    assert [r.seed for r in plan] == [r.seed for r in plan_requests(BANDS, 2, seed=5)]  # the same scenes' seeds
+    assert plan_requests(BANDS, 2, seed=5, targets=("mug",)) == plan_requests(BANDS, 2, seed=5)
+    assert all(r.target is None for r in plan_requests(BANDS, 2, seed=5))
+
+
 def test_bad_requests_say_what_to_do():
     with pytest.raises(OcclusionRequestError, match="expected LO:HI"):
         parse_visibility_band("0.2-0.3")

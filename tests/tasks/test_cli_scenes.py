@@ -153,3 +153,24 @@ def test_interrupted_cli_run_resumes_identically(full_run, shared_generator, tmp
 def test_unknown_object_is_named(capsys, tmp_path):
     code, err = _run(capsys, "--out", str(tmp_path / "x"), "--visibility", "0.2:0.3", "--count", "1", "--objects", "mustard")
     assert code == 2 and "no object named 'mustard'" in err and "006_mustard_bottle" in err
+
+
+def test_several_objects_are_occlusion_targets_in_turn(shared_generator, tmp_path, capsys):
+    # each listed object is the occlusion target of every other image; it used to be the first
+    # one in every image, with the others as clutter
+    import json
+
+    from sim_scenes.bop import BopDataset
+
+    out = tmp_path / "two"
+    argv = ["scenes", "--out", str(out), "--visibility", "0.3:0.9", "--count", "4", "--seed", "3", "--width", "64",
+            "--height", "48", "--distractors", "1", "--objects", "025_mug,005_tomato_soup_can", "--no-progress"]
+    assert main(argv) == 0
+    ds = BopDataset(out)
+    names = {i: info.name for i, info in ds.models_info.items()}
+    targets = [names[ds.gt(1, im, masks=False)[ds.image_meta(1, im)["target_gt_id"]].obj_id] for im in range(4)]
+    assert targets == ["025_mug", "005_tomato_soup_can"] * 2
+    config = json.loads((out / "generation_config.json").read_text())["config"]
+    assert config["targets_in_turn"] == ["025_mug", "005_tomato_soup_can"] and config["scene_config"]["targets"] == []
+    assert main(argv) == 0  # the same command resumes
+    capsys.readouterr()
