@@ -31,6 +31,7 @@ from tasks.estimation import estimate_dataset, images_per_decile
 from tasks.methods import build_estimator
 from tasks.scoring import score_poses
 from tasks.scoring.recall import dataset_images, load_scoring_models
+from waldo.descriptors import fitted_normals
 from waldo.matching import observation_prior, observed_cloud
 
 
@@ -47,15 +48,8 @@ class NoisyDepth(BopDataset):
 
 
 def pca_normals(obs):
-    import open3d as o3d
-
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(obs.points, dtype=np.float64)))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.15, max_nn=30))
-    n = np.asarray(cloud.normals)
     camera = -np.asarray(obs.centroid_mm, dtype=np.float64) / obs.radius_mm  # the camera in the normalised frame
-    flip = ((np.asarray(obs.points) - camera) * n).sum(1) > 0
-    n[flip] *= -1.0
-    return dataclasses.replace(obs, normals=n.astype(np.float32))
+    return dataclasses.replace(obs, normals=fitted_normals(obs.points, camera, radius=0.15))
 
 
 def estimator_for(variant):

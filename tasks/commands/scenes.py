@@ -147,8 +147,9 @@ def _run(args: argparse.Namespace) -> int:
         targets = None
     # several target objects: each image takes one of them in turn as its occlusion target
     # (plan_requests); a single one is the scene config's target
-    requests = plan_requests(bands, args.count, args.seed, targets=targets or ())
-    base = _scene_config(args, targets if targets is None or len(targets) == 1 else None)
+    in_turn = targets is not None and len(targets) > 1
+    requests = plan_requests(bands, args.count, args.seed, targets=targets if in_turn else ())
+    base = _scene_config(args, None if in_turn else targets)
     resolved: dict[str, Any] = {
         "command": "scenes",
         "bands": [list(b) for b in bands],
@@ -157,7 +158,7 @@ def _run(args: argparse.Namespace) -> int:
         "meshes": meshes,
         "scene_config": json.loads(base.to_json()),
     }
-    if targets is not None and len(targets) > 1:  # (absent otherwise, so earlier datasets still resume)
+    if in_turn:  # (absent otherwise, so earlier datasets still resume)
         resolved["targets_in_turn"] = targets
 
     def model_for(obj_id: int) -> ModelEntry:
