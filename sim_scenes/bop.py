@@ -226,6 +226,25 @@ def _model_info_json(info: ModelInfo) -> dict[str, Any]:
     return entry
 
 
+def _symmetries_sorted(entry: Mapping[str, Any]) -> dict[str, Any]:
+    """A models_info entry with its discrete symmetries in a canonical order (a set, for BOP)."""
+    out = dict(entry)
+    if "symmetries_discrete" in out:
+        out["symmetries_discrete"] = sorted(out["symmetries_discrete"], key=lambda T: [round(float(v), 4) for v in T])
+    return out
+
+
+def _same_json_numbers(a: Any, b: Any, atol: float = 1e-6) -> bool:
+    """JSON-like values equal up to ``atol`` on every number (a re-derivation's float noise)."""
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        return a.keys() == b.keys() and all(_same_json_numbers(a[k], b[k], atol) for k in a)
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        return len(a) == len(b) and all(_same_json_numbers(x, y, atol) for x, y in zip(a, b, strict=True))
+    if isinstance(a, int | float) and isinstance(b, int | float):
+        return abs(float(a) - float(b)) <= atol
+    return a == b
+
+
 def _model_info_from_json(obj_id: int, entry: Any, path: Path, name: str) -> ModelInfo:
     if not isinstance(entry, Mapping):
         raise BopFormatError(f"{path}: entry of obj_id {obj_id} is {type(entry).__name__}; expected an object")
@@ -537,6 +556,26 @@ class BopWriter:
 
     def has_model(self, obj_id: int) -> bool:
         return obj_id in self._models_info
+
+    def model_ids(self) -> list[int]:
+        """The obj_ids whose models the dataset holds."""
+        return sorted(self._models_info)
+
+    def refresh_model_info(self, info: ModelInfo) -> bool:
+        """Rewrite the ``models_info`` entry of a model already written when ``info`` differs from it
+        (derived data such as the symmetries, re-derived by a newer version; the images and their
+        ground truth do not depend on it). Returns whether the entry changed."""
+        obj_id = int(info.obj_id)
+        if obj_id not in self._models_info:
+            raise BopFormatError(f"obj_id {obj_id} has no model in {self.models_dir}; write_model it first")
+        entry = _model_info_json(info)
+        if _same_json_numbers(_symmetries_sorted(entry), _symmetries_sorted(self._models_info[obj_id])):
+            return False  # the same symmetries, perhaps listed in another order
+        self._models_info[obj_id] = entry
+        info_json = {str(k): v for k, v in self._models_info.items()}
+        write_json_atomic(self.models_eval_dir / _MODELS_INFO, info_json)
+        write_json_atomic(self.models_dir / _MODELS_INFO, info_json)
+        return True
 
     # -- models
     def write_model(self, model: ModelEntry) -> None:

@@ -360,6 +360,7 @@ def generate_dataset(
         if done:
             log.info("%s: resuming, %d of %d images already written", root, len(done), len(requests))
         todo = [r for r in requests if (r.scene_id, r.im_id) not in done]
+        _refresh_models_info(writer, model_for)
         bar = tqdm(total=len(requests), initial=len(done), disable=not progress, desc="scenes", unit="img")
 
         def encode(request: ImageRequest, frame: Frame, used: ImageRequest) -> RenderedImage:
@@ -424,6 +425,20 @@ def _render_with_retries(
         f"image {request.im_id}: visibility band {band} was not met in {retries + 1} scenes (last: {last}); "
         f"widen the band, change the objects or distractors, or allow more retries"
     ) from last
+
+
+def _refresh_models_info(writer: BopWriter, model_for: Callable[[int], ModelEntry]) -> None:
+    """On resume: bring the written models' derived ``models_info`` (symmetries) up to this version's."""
+    for obj_id in writer.model_ids():
+        try:
+            model = model_for(obj_id)
+        except SimScenesError:  # not in this run's library: its entry stays as written
+            continue
+        if writer.refresh_model_info(model.info):
+            log.warning(
+                "obj_id %d (%s): models_info updated to this version's derivation (symmetries, "
+                "sim_scenes.symmetry); scores computed from this dataset before used the old entry", obj_id, model.name,
+            )
 
 
 def _summarise(root: Path, requests: Sequence[ImageRequest], generated: int, resumed: int) -> DatasetSummary:

@@ -1,5 +1,7 @@
+import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 from bop_fixtures import model_for, synthetic_frame
 
@@ -176,3 +178,34 @@ def test_interrupted_render_many_resumes_to_identical_output(tmp_path):
     assert _files(tmp_path / "part") == _files(tmp_path / "full")
     with pytest.raises(SimScenesError, match="exactly one of render and render_many"):
         generate_dataset(tmp_path / "part", plan, render, model_for, CONFIG, progress=False, render_many=in_order)
+
+
+def test_resume_brings_derived_symmetries_up_to_date_and_leaves_images_alone(tmp_path, caplog):
+    plan = plan_requests(BANDS, 2, seed=5)
+    generate_dataset(tmp_path / "ds", plan, render, model_for, CONFIG, progress=False)
+    before = _files(tmp_path / "ds")
+    written = BopDataset(tmp_path / "ds").models_info
+    obj_id = min(written)
+    half_turns = np.stack([written[obj_id].symmetries_discrete[0], np.diag([1.0, -1.0, -1.0, 1.0])])
+
+    def newer_model_for(i, order=slice(None)):  # a newer version derives a half turn the old one missed
+        entry = model_for(i)
+        if i != obj_id:
+            return entry
+        return dataclasses.replace(entry, info=dataclasses.replace(entry.info, symmetries_discrete=half_turns[order]))
+
+    with caplog.at_level("WARNING"):
+        summary = generate_dataset(tmp_path / "ds", plan, render, newer_model_for, CONFIG, progress=False)
+    assert (summary.resumed, summary.generated) == (6, 0)
+    assert f"obj_id {obj_id}" in caplog.text and "models_info updated" in caplog.text
+    refreshed = BopDataset(tmp_path / "ds").models_info
+    np.testing.assert_allclose(refreshed[obj_id].symmetries_discrete, half_turns)
+    after = _files(tmp_path / "ds")
+    changed = {k for k in before if before[k] != after[k]}
+    assert changed == {"models/models_info.json", "models_eval/models_info.json"}
+
+    # the same symmetries again (in any order): nothing is rewritten or reported
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        generate_dataset(tmp_path / "ds", plan, render, lambda i: newer_model_for(i, slice(None, None, -1)), CONFIG, progress=False)
+    assert "models_info updated" not in caplog.text and _files(tmp_path / "ds") == after
