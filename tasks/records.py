@@ -89,6 +89,24 @@ class RecordStore:
     def get(self, key: str) -> dict[str, Any] | None:
         return self._records.get(key)
 
+    def set_aside(self, keys: set[str], aside_path: str | os.PathLike[str]) -> int:
+        """Move the records of ``keys`` out of the store: appended to ``aside_path`` (kept, never
+        overwritten), then the store's file rewritten without them atomically. Returns how many."""
+        gone = [self._records[k] for k in keys if k in self._records]
+        if not gone:
+            return 0
+        with open(aside_path, "a", encoding="utf-8") as fh:
+            for record in gone:
+                fh.write(json.dumps(record, sort_keys=True, allow_nan=False) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        for record in gone:
+            del self._records[record["key"]]
+        with atomic_open(self.path, "w", fsync=True, encoding="utf-8") as fh:
+            for record in self._records.values():
+                fh.write(json.dumps(record, sort_keys=True, allow_nan=False) + "\n")
+        return len(gone)
+
     def add(self, record: dict[str, Any]) -> None:
         """Append one record durably; raises DuplicateRecordError for a key already present."""
         key = record.get("key")

@@ -9,7 +9,7 @@ Pose API (see ``tasks.scoring.recall`` for every counting rule):
 * ``read_results_csv`` / ``write_results_csv`` / ``write_scores_json`` for BOP files.
 """
 
-from tasks.scoring.pose_errors import mspd, mssd, symmetry_transformations, vsd
+from tasks.scoring.pose_errors import mspd, mssd, symmetries_digest, symmetry_transformations, vsd
 from tasks.scoring.recall import (
     PRESETS,
     DecileScore,
@@ -45,6 +45,7 @@ __all__ = [
     "score_image",
     "score_poses",
     "summarize",
+    "symmetries_digest",
     "symmetry_transformations",
     "visibility_decile",
     "vsd",

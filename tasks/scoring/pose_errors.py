@@ -46,6 +46,7 @@ __all__ = [
     "BOP_CORRECT_THRESHOLDS",
     "MSPD_THRESHOLDS_PX",
     "MAX_SYM_DISC_STEP",
+    "symmetries_digest",
     "symmetry_transformations",
     "depth_to_distance_mm",
     "vsd",
@@ -114,6 +115,20 @@ def symmetry_transformations(info: ModelInfo, max_sym_disc_step: float = MAX_SYM
     if not continuous:
         return np.stack(discrete)
     return np.stack([C @ D for D in discrete for C in continuous])
+
+
+def symmetries_digest(info: ModelInfo) -> str:
+    """A short digest of the symmetries a model is scored with (order-free, rounded to 1e-4): a record
+    keeps it, so a resumed sweep can tell records scored with another derivation of them."""
+    import hashlib
+
+    disc = np.asarray(info.symmetries_discrete, dtype=np.float64).reshape(-1, 16)
+    rows = sorted(tuple(float(v) for v in np.round(T, 4) + 0.0) for T in disc)
+    cont = sorted(
+        tuple(float(v) for v in np.round(np.concatenate([np.ravel(a), np.ravel(o)]).astype(np.float64), 4) + 0.0)
+        for a, o in info.symmetries_continuous
+    )
+    return hashlib.sha1(repr((rows, cont)).encode()).hexdigest()[:12]
 
 
 def depth_to_distance_mm(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:

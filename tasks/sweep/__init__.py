@@ -12,7 +12,10 @@ Outputs under ``out``: ``records.jsonl`` (one record per (instance, cell, method
 ``tasks.sweep.plan``), ``summary.json``, ``results.md``, PNG plots, ``sweep.rrd`` and
 ``sweep_config.json``. A killed run continues where it stopped when the same command runs again:
 finished records are kept, missing ones are computed, nothing is counted twice; a run with more
-levels, deciles or methods adds the new cells.
+levels, deciles or methods adds the new cells. A record keeps the digest of the symmetries it was
+scored against (``symmetries_digest``); when its object's derived symmetries have changed since, the
+resumed run moves it to ``records.rescored.jsonl`` and runs its scene again (the same scene and
+estimate, scored anew).
 
 Modules, one job each: ``config`` (what defines a sweep), ``plan`` (instances, cells, keys),
 ``worker`` (running one scene; ``tasks.executors`` runs workers here or on Ray), ``summary`` (scores and

@@ -69,6 +69,43 @@ def _merged_config(out: Path, config: SweepConfig) -> SweepConfig:
     )
 
 
+def _set_aside_rescored(store: RecordStore, config: SweepConfig, out: Path) -> None:
+    """Records scored against other symmetries than their object's current ones (a newer derivation,
+    ``sim_scenes.symmetry``) are moved to ``records.rescored.jsonl``, so their scenes run again from
+    their seeds (the same scenes and estimates) and are scored anew; nothing is deleted."""
+    from tasks.scoring import symmetries_digest
+
+    digests = {}
+    stale: dict[str, str] = {}
+    legacy = 0
+    library = None
+    for record in store:
+        if record.get("R") is None or "obj_id" not in record:
+            continue
+        if "symmetries_digest" not in record:
+            legacy += 1
+            continue
+        obj_id = int(record["obj_id"])
+        if obj_id not in digests:
+            library = sweep_library(config) if library is None else library
+            digests[obj_id] = symmetries_digest(library.get(obj_id).model_info)
+        if record["symmetries_digest"] != digests[obj_id]:
+            stale[record["key"]] = str(record.get("obj_name", obj_id))
+    if stale:
+        moved = store.set_aside(set(stale), out / "records.rescored.jsonl")
+        logger.warning(
+            "%s: %d records were scored against other symmetries than their objects' current ones (%s); "
+            "they are kept in records.rescored.jsonl and their scenes run again", out, moved, ", ".join(sorted(set(stale.values()))),
+        )
+    if legacy:
+        logger.warning(
+            "%s: %d records predate the symmetry digest (fourteenth session); those of objects whose derived "
+            "symmetries changed since (051_large_clamp, 021_bleach_cleanser, custom meshes with turns off the "
+            "bbox centre or the frame's axes) keep their old scores: move them out of records.jsonl to re-run them",
+            out, legacy,
+        )
+
+
 def validate_sweep(config: SweepConfig) -> list[str]:
     """Everything a sweep needs, checked before its folder is claimed: the custom meshes, the
     object pool, every method (a plug-in imports, a learned method's weights load), the grasp
@@ -96,6 +133,7 @@ def run_sweep(config: SweepConfig, out_dir: str | os.PathLike[str], progress: bo
     write_json_atomic(out / "sweep_config.json", folder_config.to_dict())
     tasks = plan_instances(config, pool)
     store = RecordStore(out / "records.jsonl")
+    _set_aside_rescored(store, config, out)
     items = work_items(config, tasks, store)
     n_records = sum(item.n_records for item in items)
     logger.info("sweep: %d scenes planned, %d records done, %d scenes (%d records) to run", len(tasks), len(store), len(items), n_records)

@@ -234,11 +234,12 @@ class InstanceRunner:
         return np.asarray(best.R_cam_obj), np.asarray(best.t_cam_obj_mm), score, "ok", reason, timings, extra
 
     def _score(self, R: np.ndarray, t: np.ndarray, score: float, frame: Any, obj_id: int) -> dict[str, Any]:
-        from tasks.scoring import pose_correctness
+        from tasks.scoring import pose_correctness, symmetries_digest
 
         # scored against the exact rendered depth: the errors judge the pose, not the sensor
         pc = pose_correctness(R, t, frame.target, self.scoring_model(obj_id), frame.K, frame.depth_m, self.renderer)
         return {
+            "symmetries_digest": symmetries_digest(self.library.get(obj_id).model_info),
             "R": np.asarray(R, dtype=np.float64).reshape(9).tolist(),
             "t_mm": np.asarray(t, dtype=np.float64).reshape(3).tolist(),
             "score": float(score),

@@ -100,3 +100,31 @@ def test_a_failing_estimator_is_recorded_as_a_miss_not_a_crash(tmp_path, monkeyp
     record = json.loads((tmp_path / "records.jsonl").read_text().splitlines()[0])
     assert record["status"] == "estimator_error" and "bug in a user's estimator" in record["reason"]
     assert summary["methods"]["broken_plugin:Broken"]["ar"] == 0.0
+
+
+def test_resume_rescores_records_scored_against_other_symmetries(tmp_path, caplog):
+    out = tmp_path / "run"
+    config = SweepConfig(methods=(USER_ESTIMATOR,), deciles=(9,), per_decile=1, **SMALL)
+    run_sweep(config, out, progress=False)
+    (first,) = [json.loads(line) for line in (out / "records.jsonl").read_text().splitlines()]
+    assert len(first["symmetries_digest"]) == 12
+
+    # as if scored by an older derivation of the can's symmetries: set aside, run again, scored anew
+    (out / "records.jsonl").write_text(json.dumps({**first, "symmetries_digest": "0" * 12, "correctness": -1.0}) + "\n")
+    with caplog.at_level("WARNING"):
+        run_sweep(config, out, progress=False)
+    assert "scored against other symmetries" in caplog.text
+    (again,) = [json.loads(line) for line in (out / "records.jsonl").read_text().splitlines()]
+    assert again["symmetries_digest"] == first["symmetries_digest"] and again["correctness"] == first["correctness"]
+    assert again["R"] == first["R"] and again["t_mm"] == first["t_mm"]  # the same scene, the same estimate
+    (kept,) = [json.loads(line) for line in (out / "records.rescored.jsonl").read_text().splitlines()]
+    assert kept["correctness"] == -1.0  # nothing is deleted
+
+    # a record from before the digest existed is kept as it is, with a warning
+    legacy = {k: v for k, v in again.items() if k != "symmetries_digest"}
+    (out / "records.jsonl").write_text(json.dumps(legacy) + "\n")
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        run_sweep(config, out, progress=False)
+    assert "predate the symmetry digest" in caplog.text
+    assert [json.loads(line) for line in (out / "records.jsonl").read_text().splitlines()] == [legacy]
