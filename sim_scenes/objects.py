@@ -72,7 +72,7 @@ from scipy.spatial.distance import pdist
 from sim_scenes.atomic import save_npy_atomic, save_npz_atomic
 from sim_scenes.conventions import MM_PER_M
 from sim_scenes.errors import MeshError, UnknownObjectError
-from sim_scenes.symmetry import SYMMETRY_TOL_FRACTION, detect_symmetries
+from sim_scenes.symmetry import SYMMETRY_TOL_FRACTION, describe_turns, detect_symmetries
 from sim_scenes.types import ModelInfo
 
 __all__ = [
@@ -447,7 +447,7 @@ class ObjectAsset:
         mesh = trimesh.Trimesh(vertices=vertices_mm, faces=self._sim.faces, process=False)
         discrete, continuous = detect_symmetries(mesh, diameter_mm)
         # said once per mesh (then cached): the scores of every estimate of it depend on these
-        found = [f"{len(discrete)} discrete (turns of {_turn_angles_deg(discrete)} deg)"] if len(discrete) else []
+        found = [f"{len(discrete)} discrete (turns of {describe_turns(discrete)} deg)"] if len(discrete) else []
         found += [f"{len(continuous)} continuous"] if continuous else []
         log.info("%s: symmetries derived from the geometry: %s", self.name, ", ".join(found) or "none")
         if path is not None:
@@ -723,12 +723,6 @@ def mesh_diameter_mm(vertices_mm: np.ndarray) -> float:
     if len(hull) > 6000:  # keep pdist's memory bounded
         hull = hull[np.random.default_rng(0).choice(len(hull), 6000, replace=False)]
     return float(pdist(hull).max())
-
-
-def _turn_angles_deg(discrete: np.ndarray) -> str:
-    """The distinct turn angles of (S, 4, 4) symmetries, e.g. "72/144/180"."""
-    cos = (np.trace(np.asarray(discrete)[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0
-    return "/".join(str(a) for a in sorted({int(round(math.degrees(math.acos(c)))) for c in np.clip(cos, -1.0, 1.0)}))
 
 
 def _simulation_mesh(raw: _RawObject, max_faces: int, cache_dir: Path | None) -> _SimMesh:

@@ -30,7 +30,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-__all__ = ["FLIP_STEP_DEG", "MAX_FOLD", "SYMMETRY_TOL_FRACTION", "detect_symmetries"]
+__all__ = ["FLIP_STEP_DEG", "MAX_FOLD", "SYMMETRY_TOL_FRACTION", "describe_turns", "detect_symmetries"]
 
 #: Max surface deviation (99th percentile, fraction of the diameter) for a transform to count as a
 #: symmetry: well below BOP's smallest MSSD threshold (5 %), above the scans' noise.
@@ -96,7 +96,6 @@ def _symmetries_about(
         dist = np.minimum(tree.query(moved, distance_upper_bound=2.0 * tol)[0], 2.0 * tol)
         return float(np.percentile(dist, 99)) < tol
 
-    same_deg = _SAME_TURN_DEG
     axes, flip_planes = _candidate_axes(dense - centre)
     continuous: list[np.ndarray] = []
     for axis in axes:
@@ -113,9 +112,9 @@ def _symmetries_about(
         for n in range(2, MAX_FOLD + 1):
             # an n-fold symmetry turns the shape onto itself at every multiple of its turn
             if all(fits(_axis_angle(axis, 2.0 * math.pi * k / n)) for k in range(1, n // 2 + 1)):
-                _add_turn(turns, _axis_angle(axis, 2.0 * math.pi / n), same_deg)
+                _add_turn(turns, _axis_angle(axis, 2.0 * math.pi / n))
     # exact turns first: their compositions give the flips of most shapes exactly
-    turns = _closure(turns, fits, same_deg)
+    turns = _closure(turns, fits)
     # flips about in-plane axes: consecutive passing directions are one axis, at their middle
     for axis in _cluster_middles([a for a in flip_axes if fits(_axis_angle(a, math.pi))]):
         if _parallel_to_any(axis, continuous):
@@ -123,8 +122,8 @@ def _symmetries_about(
         # about a continuous axis one flip over is enough: the turns generate the others
         if any(abs(float(np.dot(axis, c))) < 0.1 and _flips_over(turns, c) for c in continuous):
             continue
-        _add_turn(turns, _axis_angle(axis, math.pi), same_deg)
-        turns = _closure(turns, fits, same_deg)
+        _add_turn(turns, _axis_angle(axis, math.pi))
+        turns = _closure(turns, fits)
     discrete = np.zeros((len(turns), 4, 4))
     for i, R in enumerate(turns):
         discrete[i, :3, :3] = R
@@ -184,17 +183,26 @@ def _parallel_to_any(axis: np.ndarray, axes: list[np.ndarray]) -> bool:
     return any(abs(float(np.dot(axis, a))) > math.cos(math.radians(_SAME_AXIS_DEG)) for a in axes)
 
 
-def _same_turn(A: np.ndarray, B: np.ndarray, same_deg: float) -> bool:
-    cos = (np.trace(A.T @ B) - 1.0) / 2.0
-    return math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0)))) < same_deg
+def describe_turns(discrete: np.ndarray) -> str:
+    """The distinct turn angles of (S, 4, 4) symmetries in degrees, e.g. "72/144/180"."""
+    return "/".join(str(a) for a in sorted({round(_turn_deg(T[:3, :3])) for T in np.asarray(discrete)}))
 
 
-def _add_turn(turns: list[np.ndarray], R: np.ndarray, same_deg: float) -> None:
-    if not _same_turn(R, np.eye(3), same_deg) and not any(_same_turn(R, T, same_deg) for T in turns):
+def _turn_deg(R: np.ndarray) -> float:
+    """The angle (degrees) a (3, 3) rotation turns by."""
+    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _same_turn(A: np.ndarray, B: np.ndarray) -> bool:
+    return _turn_deg(A.T @ B) < _SAME_TURN_DEG
+
+
+def _add_turn(turns: list[np.ndarray], R: np.ndarray) -> None:
+    if not _same_turn(R, np.eye(3)) and not any(_same_turn(R, T) for T in turns):
         turns.append(R)
 
 
-def _closure(turns: list[np.ndarray], fits, same_deg: float) -> list[np.ndarray]:  # noqa: ANN001 - a private predicate
+def _closure(turns: list[np.ndarray], fits) -> list[np.ndarray]:  # noqa: ANN001 - a private predicate
     """Close the turns under composition (two half turns make the third); composed turns must fit."""
     closed = list(turns)
     grew = True
@@ -203,7 +211,7 @@ def _closure(turns: list[np.ndarray], fits, same_deg: float) -> list[np.ndarray]
         for A in list(closed):
             for B in list(closed):
                 C = A @ B
-                if _same_turn(C, np.eye(3), same_deg) or any(_same_turn(C, D, same_deg) for D in closed) or not fits(C):
+                if _same_turn(C, np.eye(3)) or any(_same_turn(C, D) for D in closed) or not fits(C):
                     continue
                 closed.append(C)
                 grew = True

@@ -69,7 +69,7 @@ def _merged_config(out: Path, config: SweepConfig) -> SweepConfig:
     )
 
 
-def _set_aside_rescored(store: RecordStore, config: SweepConfig, out: Path) -> None:
+def _set_aside_rescored(store: RecordStore, library: Any, out: Path) -> None:
     """Records scored against other symmetries than their object's current ones (a newer derivation,
     ``sim_scenes.symmetry``) are moved to ``records.rescored.jsonl``, so their scenes run again from
     their seeds (the same scenes and estimates) and are scored anew; nothing is deleted."""
@@ -78,7 +78,6 @@ def _set_aside_rescored(store: RecordStore, config: SweepConfig, out: Path) -> N
     digests = {}
     stale: dict[str, str] = {}
     legacy = 0
-    library = None
     for record in store:
         if record.get("R") is None or "obj_id" not in record:
             continue
@@ -87,7 +86,6 @@ def _set_aside_rescored(store: RecordStore, config: SweepConfig, out: Path) -> N
             continue
         obj_id = int(record["obj_id"])
         if obj_id not in digests:
-            library = sweep_library(config) if library is None else library
             digests[obj_id] = symmetries_digest(library.get(obj_id).model_info)
         if record["symmetries_digest"] != digests[obj_id]:
             stale[record["key"]] = str(record.get("obj_name", obj_id))
@@ -106,11 +104,11 @@ def _set_aside_rescored(store: RecordStore, config: SweepConfig, out: Path) -> N
         )
 
 
-def validate_sweep(config: SweepConfig) -> list[str]:
+def validate_sweep(config: SweepConfig, library: Any = None) -> list[str]:
     """Everything a sweep needs, checked before its folder is claimed: the custom meshes, the
     object pool, every method (a plug-in imports, a learned method's weights load), the grasp
-    planner. Returns the pool."""
-    pool = default_pool(config, sweep_library(config))
+    planner. Returns the pool. ``library``: the sweep's (``sweep_library``), built here if not given."""
+    pool = default_pool(config, sweep_library(config) if library is None else library)
     for method in config.methods:
         from tasks.methods import build_estimator
 
@@ -126,14 +124,15 @@ def run_sweep(config: SweepConfig, out_dir: str | os.PathLike[str], progress: bo
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise TasksError(f"--out {out} is a file; a sweep writes a folder")
-    pool = validate_sweep(config)  # before the folder is claimed: a failed start leaves no settings behind
+    library = sweep_library(config)
+    pool = validate_sweep(config, library)  # before the folder is claimed: a failed start leaves no settings behind
     out.mkdir(parents=True, exist_ok=True)
     _check_resume(out, config)
     folder_config = _merged_config(out, config)
     write_json_atomic(out / "sweep_config.json", folder_config.to_dict())
     tasks = plan_instances(config, pool)
     store = RecordStore(out / "records.jsonl")
-    _set_aside_rescored(store, config, out)
+    _set_aside_rescored(store, library, out)
     items = work_items(config, tasks, store)
     n_records = sum(item.n_records for item in items)
     logger.info("sweep: %d scenes planned, %d records done, %d scenes (%d records) to run", len(tasks), len(store), len(items), n_records)
