@@ -1,11 +1,11 @@
 """A user's own grasp planner: the built-in model-free one, keeping only top-down approaches.
 
 A planner is any object with ``plan(request) -> list[Grasp]`` (or a class building one with no
-arguments, or a function of the request): ``request`` is a ``tasks.planners.GraspRequest`` (RGB-D,
+arguments, or a function of the request): ``request`` is a ``tasks.grasping.planners.GraspRequest`` (RGB-D,
 K, the camera pose in the world, the table height, optionally the target's mask, a pose estimate
 and its model), the grasps come back best first in the OpenCV camera frame, mm, in the project's
-grasp frame (``tasks.grasping``: +z approach, +x closing axis). What it returns is checked
-(``tasks.planners.run_planner``): NaN, metres, an empty list or a wrong type is a miss with its
+grasp frame (``tasks.grasping.candidates``: +z approach, +x closing axis). What it returns is checked
+(``tasks.grasping.planners.run_planner``): NaN, metres, an empty list or a wrong type is a miss with its
 reason, never a crash::
 
     waldo-bench sweep --pick --grasp-planner examples.my_planner:TopDownAntipodal --out runs/mine
@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from tasks.antipodal import AntipodalPlanner
-from tasks.grasping import Grasp
-from tasks.planners import GraspRequest
+from tasks.grasping.antipodal import AntipodalPlanner
+from tasks.grasping.candidates import Grasp
+from tasks.grasping.planners import GraspRequest
 
 
 class TopDownAntipodal:

@@ -42,8 +42,6 @@ _EXPORTS = {
     "DECILES": "sim_scenes.occlusion",
     "check_band": "sim_scenes.occlusion",
     "in_band": "sim_scenes.occlusion",
-    # benchmark
-    "run_scene_benchmark": "sim_scenes.benchmark",
     # data and errors
     "Frame": "sim_scenes.types",
     "InstanceGT": "sim_scenes.types",

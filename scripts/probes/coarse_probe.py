@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tasks.commands.train import VALIDATION_SEEDS, _default_cache_dir, make_sim_world
+from tasks.cli.train import VALIDATION_SEEDS, _default_cache_dir, make_sim_world
 from waldo.augment import AugmentConfig
 from waldo.config import preset
 from waldo.model.factory import build_network

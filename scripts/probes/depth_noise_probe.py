@@ -27,11 +27,11 @@ import torch
 import waldo.pipeline as pipeline_mod
 from sim_scenes.bop import BopDataset
 from sim_scenes.depth_noise import DepthNoiseModel, apply_depth_noise
-from tasks.estimation import estimate_dataset, images_per_decile
+from tasks.evaluation.estimate import estimate_dataset, images_per_decile
+from tasks.evaluation.splits import warn_if_test_targets
 from tasks.methods import build_estimator
 from tasks.scoring import score_poses
 from tasks.scoring.recall import dataset_images, load_scoring_models
-from tasks.splits import warn_if_test_targets
 from waldo.descriptors import fitted_normals
 from waldo.matching import observation_prior, observed_cloud
 

@@ -27,9 +27,9 @@ import waldo.pipeline as pipeline_mod
 import waldo.prior as prior_mod
 from sim_scenes.bop import BopDataset
 from sim_scenes.mesh_render import MeshRenderer
-from tasks.estimation import estimate_dataset, images_per_decile
+from tasks.evaluation.estimate import estimate_dataset, images_per_decile
+from tasks.evaluation.splits import warn_if_test_targets
 from tasks.scoring.recall import ScoringModel, pose_correctness, visibility_decile
-from tasks.splits import warn_if_test_targets
 from waldo.config import preset
 from waldo.geometry import invert_rigid
 from waldo.pipeline import WaldoEstimator

@@ -17,7 +17,7 @@ import yaml  # noqa: E402
 
 import waldo.prior as prior_mod  # noqa: E402
 from sim_scenes.bop import BopDataset  # noqa: E402
-from tasks.estimation import estimate_dataset, images_per_decile  # noqa: E402
+from tasks.evaluation.estimate import estimate_dataset, images_per_decile  # noqa: E402
 from waldo.config import preset  # noqa: E402
 from waldo.pipeline import WaldoEstimator  # noqa: E402
 

@@ -3,7 +3,7 @@ configuration and pickled under runs/probe/ (several minutes each): shared by th
 import pickle
 from pathlib import Path
 
-from tasks.commands.train import _default_cache_dir, build_validation_sets
+from tasks.cli.train import _default_cache_dir, build_validation_sets
 from waldo.train.data import DataConfig
 
 

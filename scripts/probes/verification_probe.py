@@ -23,8 +23,8 @@ from guard_probe import _nn, uar_by_rule  # this folder is on sys.path when the 
 from scipy.spatial import cKDTree
 
 from sim_scenes.bop import BopDataset
+from tasks.evaluation.splits import warn_if_test_targets
 from tasks.scoring.recall import visibility_decile
-from tasks.splits import warn_if_test_targets
 from waldo.verification import consistency_tolerance_mm, depth_consistency
 
 

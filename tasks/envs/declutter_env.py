@@ -155,7 +155,7 @@ class DeclutterEnv(gym.Env):
     each visible object), for reference.
 
     ``robot``: ``floating`` (default, the free-floating 2F-85) or ``ur5e`` (the 2F-85 on a UR5e
-    beside the table, parked at home between grasps; ``tasks.arm_pick``): a grasp out of its reach
+    beside the table, parked at home between grasps; ``tasks.grasping.arm_pick``): a grasp out of its reach
     fails as ``unreachable``, and ``first_reachable(actions)`` picks the first of a planner's
     ranked grasps it can reach.
     """
@@ -174,7 +174,7 @@ class DeclutterEnv(gym.Env):
         library: Any = None,
         robot: str = "floating",
     ) -> None:
-        from tasks.pick import check_robot
+        from tasks.grasping.pick import check_robot
 
         where = "DeclutterEnv option"
         self.robot = check_robot(where, robot)
@@ -221,7 +221,7 @@ class DeclutterEnv(gym.Env):
             }
         )
         self._generator: Any = None
-        self._scene: Any = None  # tasks.pick.PickScene
+        self._scene: Any = None  # tasks.grasping.pick.PickScene
         self._names: list[str] = []  # object i of the physics <-> self._names[i]
         self._drawn: list[str] = []  # the objects drawn for the episode (some may find no room)
         self._present: list[int] = []  # indices still on the table
@@ -338,7 +338,7 @@ class DeclutterEnv(gym.Env):
         the camera sees (its visible mask keeps the others as obstacles)."""
         if self._obs is None:
             raise TasksError("call reset() first: oracle_grasps() needs an episode")
-        from tasks.planners import GraspRequest, PosePlanner, sorted_by_score
+        from tasks.grasping.planners import GraspRequest, PosePlanner, sorted_by_score
 
         planner = PosePlanner()
         grasps = []
@@ -355,7 +355,7 @@ class DeclutterEnv(gym.Env):
 
     def _build(self, names: list[str], layout: str, rng: np.random.Generator) -> None:
         from sim_scenes.conventions import look_at_T_world_cam
-        from tasks.pick import PlacedObject, build_pick_scene
+        from tasks.grasping.pick import PlacedObject, build_pick_scene
 
         assets = [self.library.get(n) for n in names]
         poses = layout_poses(assets, layout, rng)
@@ -413,7 +413,7 @@ class DeclutterEnv(gym.Env):
         """Park the robot with the pads open, let the objects come to rest, take away those that left the scene."""
         import mujoco
 
-        from tasks.pick import park_robot
+        from tasks.grasping.pick import park_robot
 
         scene = self._scene
         model, data = scene.model, scene.data
@@ -496,7 +496,7 @@ class DeclutterEnv(gym.Env):
         return T_world_grasp, opening
 
     def _execute(self, action: Any) -> dict[str, Any]:
-        from tasks.pick import execute_in_scene
+        from tasks.grasping.pick import execute_in_scene
 
         T_world_grasp, opening = self._world_grasp(action)
         aimed = self._nearest(T_world_grasp[:3, 3])

@@ -18,7 +18,7 @@ logger = logging.getLogger(__name__)
 
 #: Default target pool: built-in objects with an executable oracle grasp in at least half of their
 #: rest poses and >= 90 % oracle success there (10 fully visible single-object episodes each,
-#: ``python -m tasks.benchmark_envs --oracle``). The others are too wide for the 85 mm opening in
+#: ``python -m benchmarks.envs --oracle``). The others are too wide for the 85 mm opening in
 #: most stable poses (master chef can, cracker / sugar / pudding / macaroni boxes, wood block,
 #: mustard and bleach bottles, tuna and potted-meat cans, black bowl), too heavy for their only
 #: narrow part (frying pan: every grasp has too long a lever arm), or slip out (pitcher handle,
@@ -78,7 +78,7 @@ class OccludedPickEnv(OccludedSceneEnv):
     the commanded opening), and ``opening_mm`` (1,) the pad gap before closing (0..85 mm). The
     environment then simulates, with real contact physics and no welding: pre-grasp 10 cm back
     along the approach axis, approach, close, lift 15 cm, hold 1 s (~2.8 s simulated, bounded).
-    ``tasks.grasping.grasp_from_pose(pose, asset, info["T_world_cam_mm"], table_z)`` turns a pose
+    ``tasks.grasping.candidates.grasp_from_pose(pose, asset, info["T_world_cam_mm"], table_z)`` turns a pose
     estimate into such an action; ``oracle_action()`` does so from the ground-truth pose.
 
     **Randomizations.** As ``OccludedPose-v0``; the default target pool is
@@ -94,14 +94,14 @@ class OccludedPickEnv(OccludedSceneEnv):
 
     **Robot.** ``robot="floating"`` (default): the free-floating gripper, placed at the pre-grasp.
     ``robot="ur5e"``: the same 2F-85 on a UR5e beside the table (``sim_scenes.arm``) that moves
-    from home to the pre-grasp in joint space first (``tasks.arm_pick``): a grasp out of its reach
+    from home to the pre-grasp in joint space first (``tasks.grasping.arm_pick``): a grasp out of its reach
     fails with reason ``unreachable``, the arm hitting the table or an object before the grasp with
     ``arm_collision``. ``first_reachable(actions)`` picks the first of a planner's ranked grasps
     the robot can reach.
     """
 
     def __init__(self, robot: str = "floating", **kwargs: Any) -> None:
-        from tasks.pick import check_robot
+        from tasks.grasping.pick import check_robot
 
         self.robot = check_robot("OccludedPickEnv option", robot)
         super().__init__(**kwargs)
@@ -122,7 +122,7 @@ class OccludedPickEnv(OccludedSceneEnv):
 
     def _initialize_episode(self, rng: np.random.Generator, options: Mapping[str, Any]) -> None:
         """Rebuild the frame's scene as physics (library collision parts at the GT poses) plus the gripper."""
-        from tasks.pick import PlacedObject, build_pick_scene
+        from tasks.grasping.pick import PlacedObject, build_pick_scene
 
         frame = self.frame
         T_world_cam_m = np.asarray(frame.T_world_cam, dtype=np.float64).copy()
@@ -157,10 +157,10 @@ class OccludedPickEnv(OccludedSceneEnv):
         """The best grasp from the ground-truth pose as an action (None if the object admits none).
 
         With ``avoid_clutter`` the grasp also keeps clear of everything else the depth image
-        shows (``tasks.grasping.obstacle_points_from_depth``), as a perception pipeline could.
+        shows (``tasks.grasping.candidates.obstacle_points_from_depth``), as a perception pipeline could.
         """
         self._require_episode("oracle_action()")
-        from tasks.grasping import grasp_from_pose, obstacle_points_from_depth
+        from tasks.grasping.candidates import grasp_from_pose, obstacle_points_from_depth
 
         frame = self.frame
         obstacles = None
@@ -197,7 +197,7 @@ class OccludedPickEnv(OccludedSceneEnv):
 
     def evaluate(self, action: Mapping[str, Any]) -> dict[str, Any]:
         """Execute a grasp action and judge it (see the class docstring)."""
-        from tasks.pick import execute_in_scene
+        from tasks.grasping.pick import execute_in_scene
 
         T_world_grasp, opening = self._world_grasp(action)
         scene = self.pick_scene
@@ -281,7 +281,7 @@ def first_reachable_action(scene: Any, actions: Sequence[Any], world_grasp: Any)
     """Index of the first of ``actions`` whose grasp the scene's robot reaches (inverse kinematics
     alone, nothing is advanced), or None. ``world_grasp(action)`` turns an action into
     (T_world_grasp (4, 4) metres, opening_mm) or raises ``ActionError``; malformed ones are skipped."""
-    from tasks.pick import grasp_reachable
+    from tasks.grasping.pick import grasp_reachable
 
     for k, action in enumerate(actions):
         try:

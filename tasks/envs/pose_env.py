@@ -123,7 +123,7 @@ class OccludedSceneEnv(gym.Env):
     or id (default: drawn from ``objects``); ``distractors`` number of other objects;
     ``depth_noise`` (level >= 0: 0 exact depth, the default; 1 the default sensor model) and
     ``mask_noise`` (corruption severity in [0, 1] of the observed mask; 0, the default, is the
-    ground-truth visible mask), applied as ``tasks.sensor.apply_sensor`` does for a sweep's cell
+    ground-truth visible mask), applied as ``tasks.evaluation.sensor.apply_sensor`` does for a sweep's cell
     (noise streams seeded by the scene seed); any other ``sim_scenes.scene.SceneConfig`` field by
     name (``scene`` holds a dict of them too), except those the environment sets itself (targets,
     width, height, seed). Every option is checked before a scene is generated
@@ -221,7 +221,7 @@ class OccludedSceneEnv(gym.Env):
             options, visibility=self.default_visibility, distractors=self.default_distractors, scene=self.scene_defaults
         )
         super().reset(seed=seed)
-        from tasks.sensor import SensorFactors
+        from tasks.evaluation.sensor import SensorFactors
 
         self._sensor = SensorFactors(parsed.depth_noise, parsed.mask_noise)
         config = self._scene_config(self.np_random, parsed)
@@ -302,7 +302,7 @@ class OccludedSceneEnv(gym.Env):
         return SceneConfig(**fields)
 
     def _observation(self) -> dict[str, Any]:
-        from tasks.sensor import apply_sensor
+        from tasks.evaluation.sensor import apply_sensor
 
         frame = self.frame
         target = frame.target

@@ -34,10 +34,10 @@ from typing import Any
 
 import numpy as np
 
+from atomic_files import atomic_open, write_text_atomic
 from tasks.errors import ResultsFormatError
 from tasks.scoring.pose_checks import METRES_SUSPECT_MM, R_TOLERANCE, magnitude_problem
 from tasks.scoring.recall import PoseScores, ScoredPose
-from waldo.atomic import atomic_open, write_text_atomic
 
 __all__ = [
     "RESULTS_HEADER",

@@ -18,7 +18,7 @@ resumed run moves it to ``records.rescored.jsonl`` and runs its scene again (the
 estimate, scored anew).
 
 Modules, one job each: ``config`` (what defines a sweep), ``plan`` (instances, cells, keys),
-``worker`` (running one scene; ``tasks.executors`` runs workers here or on Ray), ``summary`` (scores and
+``worker`` (running one scene; ``tasks.sweep.executors`` runs workers here or on Ray), ``summary`` (scores and
 factor comparisons), ``run`` (the driver that owns the records store).
 """
 

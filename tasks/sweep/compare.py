@@ -25,11 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from atomic_files import write_text_atomic
 from tasks.errors import TasksError
-from tasks.records import RecordStore, write_json_atomic
 from tasks.sweep.config import N_DECILES, ORACLE
+from tasks.sweep.records import RecordStore, write_json_atomic
 from tasks.sweep.summary import base_levels, cell_of, factors_of, method_summary, paired_difference
-from waldo.atomic import write_text_atomic
 
 __all__ = [
     "LOW_DECILES", "compare_methods", "load_base_records", "methods_markdown", "protocol_lines", "write_comparison",

@@ -84,16 +84,16 @@ class SweepConfig:
         severity in [0, 1] (0 = ground-truth visible mask); masks: the mask source, ``gt`` or
         ``detector`` (``rgbd-templates`` detections; mask noise applies to ``gt`` only).
     grasp_planner: None (``grasp_from_pose`` on each method's estimate, as always), ``pose`` (the
-        same grasps through ``tasks.planners``, the record's pick naming the planner and its plan),
+        same grasps through ``tasks.grasping.planners``, the record's pick naming the planner and its plan),
         ``antipodal`` (model-free, on the sensed depth and mask) or a ``package.module:Name`` planner
-        (``tasks.planners``); the oracle's picks stay the built-in planner on the true pose.
+        (``tasks.grasping.planners``); the oracle's picks stay the built-in planner on the true pose.
     workers: processes or Ray actors (each builds its own renderers and estimators).
     executor: ``local`` (this machine's processes) or ``ray`` (actors on a Ray cluster at
-        ``ray_address``, or a private local instance when it is None); see ``tasks.executors``.
+        ``ray_address``, or a private local instance when it is None); see ``tasks.sweep.executors``.
     estimate_timeout: seconds one estimate may take before it is recorded as a miss with status
         ``timeout`` (None: no limit); not an outcome setting, so a resumed run may change it.
     robot: what executes the picks: ``floating`` (the free-floating 2F-85) or ``ur5e`` (the 2F-85
-        on a UR5e beside the table; ``tasks.arm_pick``): of a planner's ranked grasps the first it
+        on a UR5e beside the table; ``tasks.grasping.arm_pick``): of a planner's ranked grasps the first it
         can reach is executed, and a grasp out of reach fails as ``unreachable``.
 
     A config read from YAML/JSON is checked key by key: booleans must be real booleans (``true``,
@@ -146,7 +146,7 @@ class SweepConfig:
         object.__setattr__(self, "depth_noise", parse_levels("depth_noise", self.depth_noise))
         object.__setattr__(self, "mask_noise", parse_levels("mask_noise", self.mask_noise))
         object.__setattr__(self, "meshes", tuple(_absolute_mesh(m) for m in self.meshes))
-        from tasks.sensor import MASK_SOURCES
+        from tasks.evaluation.sensor import MASK_SOURCES
 
         masks = [self.masks] if isinstance(self.masks, str) else list(self.masks)
         masks = [m.strip() for v in masks for m in str(v).split(",") if m.strip()]
@@ -166,11 +166,11 @@ class SweepConfig:
             decile_band(d)
         if not self.deciles and not self.natural:
             raise TasksError("a sweep needs at least one decile (e.g. --deciles all, or --deciles natural)")
-        from tasks.pick import ROBOTS
+        from tasks.grasping.pick import ROBOTS
 
         if self.robot not in ROBOTS:
             raise TasksError(f"robot={self.robot!r}: choose one of {list(ROBOTS)}")
-        from tasks.executors import EXECUTORS
+        from tasks.sweep.executors import EXECUTORS
 
         if self.executor not in EXECUTORS:
             raise TasksError(f"executor={self.executor!r}: choose one of {list(EXECUTORS)}")
@@ -262,7 +262,7 @@ def _decile_ints(values: Any) -> list[int]:
 
 def _absolute_mesh(spec: str) -> str:
     """``PATH[:UNIT]`` with an absolute path (workers and resumed runs may start elsewhere)."""
-    from tasks.commands.scenes import parse_mesh_arg
+    from tasks.cli.scenes import parse_mesh_arg
 
     path, unit = parse_mesh_arg(str(spec))
     return f"{path.expanduser().resolve()}:{unit}"

@@ -18,12 +18,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from atomic_files import write_text_atomic
 from tasks.errors import TasksError
-from tasks.records import write_json_atomic
 from tasks.sweep.compare import _instance_key, load_base_records
 from tasks.sweep.config import N_DECILES
+from tasks.sweep.records import write_json_atomic
 from tasks.sweep.summary import paired_difference
-from waldo.atomic import write_text_atomic
 
 __all__ = ["compare_picks", "picks_markdown", "write_picks"]
 

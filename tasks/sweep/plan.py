@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from tasks.errors import TasksError
-from tasks.sensor import SensorFactors
+from tasks.evaluation.sensor import SensorFactors
 from tasks.sweep.config import DEFAULT_DISTRACTORS, N_DECILES, ORACLE, SweepConfig, decile_band
 
 __all__ = [

@@ -1,6 +1,6 @@
 """The sweep driver: validate, claim the folder, plan, run the missing work on an executor, append
 each record to the crash-safe store as it arrives, then summarise and write tables, plots and
-the rerun recording. Only this driver writes the store, whichever executor (``tasks.executors``:
+the rerun recording. Only this driver writes the store, whichever executor (``tasks.sweep.executors``:
 this machine's processes, or Ray actors) runs the work.
 
 Before any work the driver checks what it will write: the folder and its records file must be
@@ -27,10 +27,10 @@ from typing import Any
 from tqdm import tqdm
 
 from tasks.errors import TasksError
-from tasks.executors import capped_workers, make_executor
-from tasks.records import RecordStore, write_json_atomic
 from tasks.sweep.config import ORACLE, SweepConfig
+from tasks.sweep.executors import capped_workers, make_executor
 from tasks.sweep.plan import default_pool, plan_instances, sensor_cells, sweep_library, work_items
+from tasks.sweep.records import RecordStore, write_json_atomic
 from tasks.sweep.summary import summarize_records
 from tasks.sweep.warmup import warm_object_caches
 from tasks.sweep.worker import WORKER_MEMORY_GB, InstanceRunner, grasp_planner
@@ -211,7 +211,7 @@ def run_sweep(config: SweepConfig, out_dir: str | os.PathLike[str], progress: bo
 
 
 def _run_locked(config: SweepConfig, out: Path, library: Any, pool: list[str], progress: bool) -> dict[str, Any]:
-    from tasks.report import markdown_report, write_plots
+    from tasks.sweep.report import markdown_report, write_plots
 
     _check_resume(out, config)
     folder_config = _merged_config(out, config)
@@ -225,8 +225,8 @@ def _run_locked(config: SweepConfig, out: Path, library: Any, pool: list[str], p
 
     recorder = None
     if config.rerun:
-        from tasks.rerun_log import SweepRecorder
-        from tasks.rerun_scene import library_mesh
+        from tasks.recording.scene import library_mesh
+        from tasks.recording.sweep import SweepRecorder
 
         # a fresh recording id per run: a resumed run's file opens beside the earlier one
         recorder = SweepRecorder(out / "sweep.rrd.partial", recording_name=f"{out.name} {time.strftime('%Y-%m-%d %H:%M:%S')}",
@@ -289,6 +289,6 @@ def recorder_close(recorder: Any, out: Path, store: RecordStore, config: SweepCo
     except TasksError:
         pass  # nothing scored yet: the recording keeps what was logged
     recorder.close()
-    from tasks.rerun_log import place_recording
+    from tasks.recording.sweep import place_recording
 
     place_recording(out / "sweep.rrd.partial", out / "sweep.rrd")

@@ -95,7 +95,7 @@ def warm_object_caches(config: SweepConfig, library: Any, pool: Sequence[str], w
     """Fill the disk cache for every object of ``library`` (templates and symmetries for ``pool``),
     with up to ``workers`` processes; a no-op when an earlier warm-up of the same objects finished."""
     from sim_scenes.objects import default_cache_dir
-    from tasks.executors import LocalExecutor
+    from tasks.sweep.executors import LocalExecutor
 
     names = list(library.names())
     cache_root = default_cache_dir()

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from tasks.errors import TasksError
-from tasks.sensor import SensorFactors, apply_sensor
+from tasks.evaluation.sensor import SensorFactors, apply_sensor
 from tasks.sweep.config import N_DECILES, ORACLE, SweepConfig
 from tasks.sweep.plan import InstanceTask, WorkItem, factor_values, record_key, sweep_library
 
@@ -344,7 +344,7 @@ class InstanceRunner:
                       sensed: Mapping[str, Any]) -> tuple[dict[str, Any], np.ndarray | None]:
         """A pick with ``--grasp-planner``: the planner gets what the method saw (the sensed depth and
         mask) and its pose estimate, if any; a model-free planner needs none."""
-        from tasks.planners import GraspRequest, run_planner
+        from tasks.grasping.planners import GraspRequest, run_planner
 
         env = self.env
         mask = sensed.get("mask")
@@ -395,8 +395,8 @@ class InstanceRunner:
     def _log_item(self, task: InstanceTask, cell: SensorFactors, rec: Mapping[str, Any], frame: Any,
                   sensed: Mapping[str, Any], model: Any, R: Any, t: Any, extra: Mapping[str, Any],
                   path: np.ndarray | None, grasp_action: Mapping[str, Any] | None = None) -> Any:
-        from tasks.rerun_log import InstanceLog
-        from tasks.rerun_scene import GraspPose, SceneObject, TableBox
+        from tasks.recording.scene import GraspPose, SceneObject, TableBox
+        from tasks.recording.sweep import InstanceLog
 
         names = [self.library.get(int(inst.obj_id)).name for inst in frame.instances]
         vsd = rec.get("vsd_errors")
@@ -443,17 +443,17 @@ class _Pose:
 
 
 def _builtin_grasp_from_pose() -> Any:
-    from tasks.grasping import grasp_from_pose
+    from tasks.grasping.candidates import grasp_from_pose
 
     return grasp_from_pose
 
 
 def grasp_planner(spec: str | None, seed: int = 0) -> Any:
-    """Without ``--grasp-planner``, ``tasks.grasping.grasp_from_pose`` (today's picks, records
-    unchanged); else the planner it names (``tasks.planners.load_planner``: ``pose``,
+    """Without ``--grasp-planner``, ``tasks.grasping.candidates.grasp_from_pose`` (today's picks, records
+    unchanged); else the planner it names (``tasks.grasping.planners.load_planner``: ``pose``,
     ``antipodal`` or ``package.module:Name``), raising ``PluginError`` naming a bad one."""
     if spec is None:
         return _builtin_grasp_from_pose()
-    from tasks.planners import load_planner
+    from tasks.grasping.planners import load_planner
 
     return load_planner(spec, seed=seed)

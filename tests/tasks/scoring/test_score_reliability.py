@@ -135,7 +135,7 @@ def test_an_object_missing_from_models_info_is_blamed_on_models_info(copy_root, 
 
 
 def test_score_uses_the_per_decile_the_estimate_recorded(bop_root, tmp_path, capsys, caplog, oracle):
-    caplog.set_level(logging.INFO, logger="tasks.commands.score")
+    caplog.set_level(logging.INFO, logger="tasks.cli.score")
     results = tmp_path / "r.csv"
     assert _estimate(bop_root, results, "--per-decile", "1") == 0
     assert json.loads((tmp_path / "r.csv.config.json").read_text())["per_decile"] == 1
