@@ -50,7 +50,7 @@ import cv2
 import numpy as np
 import trimesh
 
-from sim_scenes.atomic import write_bytes_atomic
+from atomic_files import write_bytes_atomic
 from sim_scenes.conventions import invert_T, make_T
 from sim_scenes.errors import BopFormatError
 from sim_scenes.occlusion import in_band

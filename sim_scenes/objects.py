@@ -96,7 +96,7 @@ import trimesh
 from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.distance import pdist
 
-from sim_scenes.atomic import cache_folder_problem, default_cache_root, save_npy_atomic, save_npz_atomic
+from atomic_files import cache_folder_problem, default_cache_root, save_npy_atomic, save_npz_atomic
 from sim_scenes.conventions import MM_PER_M
 from sim_scenes.errors import MeshError, SimScenesError, UnknownObjectError, UnknownSplitError
 from sim_scenes.symmetry import SYMMETRY_TOL_FRACTION, describe_turns, detect_symmetries

@@ -27,7 +27,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.distance import pdist
 
-from sim_scenes.atomic import temp_path_for, write_bytes_atomic
+from atomic_files import temp_path_for, write_bytes_atomic
 from sim_scenes.errors import MeshError
 
 __all__ = [

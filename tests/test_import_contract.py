@@ -1,6 +1,7 @@
 """The one-way import rule, read from the source (every import statement, at any depth): waldo never
 imports the simulator or the harness (so it runs on a real camera's frames), sim_scenes never
-imports torch, waldo or the harness, and only the console entry point imports the CLI."""
+imports torch, waldo or the harness, atomic_files (the atomic writers all three share) imports none
+of them, and only the console entry point imports the CLI."""
 
 import ast
 import sys
@@ -11,6 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 FORBIDDEN = {
+    "atomic_files": ("sim_scenes", "waldo", "tasks", "torch", "mujoco"),
     "waldo": ("sim_scenes", "mujoco", "tasks"),
     "sim_scenes": ("torch", "waldo", "tasks"),
 }
@@ -39,6 +41,15 @@ def _violations(package: str, forbidden: tuple[str, ...]) -> list[str]:
 @pytest.mark.parametrize("package", sorted(FORBIDDEN))
 def test_the_packages_import_one_way(package):
     assert _violations(package, FORBIDDEN[package]) == []
+
+
+def test_the_packages_write_through_the_shared_atomic_writers():
+    users = {
+        package: any(name.split(".")[0] == "atomic_files" for path in (ROOT / package).rglob("*.py") for _, name in _imports(path))
+        for package in ("sim_scenes", "waldo", "tasks")
+    }
+    assert users == {"sim_scenes": True, "waldo": True, "tasks": True}
+    assert not (ROOT / "waldo" / "atomic.py").exists() and not (ROOT / "sim_scenes" / "atomic.py").exists()
 
 
 def test_only_the_entry_point_imports_the_cli():

@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from waldo.atomic import atomic_open, write_text_atomic
+from atomic_files import atomic_open, write_text_atomic
 from waldo.config import WaldoConfig, config_from_dict, config_to_dict
 from waldo.errors import WaldoError, WeightsError
 from waldo.model.factory import build_network

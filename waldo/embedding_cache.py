@@ -6,7 +6,7 @@ sweep worker, each rerun. The embedding is a pure function of the network's para
 model cloud's inputs, so it is cached under a key hashing both: new weights, templates, points
 or descriptors make a new entry, never a stale hit.
 
-Entries live in ``$WALDO_BENCH_CACHE/embeddings`` (``waldo.atomic.default_cache_root``), one
+Entries live in ``$WALDO_BENCH_CACHE/embeddings`` (``atomic_files.default_cache_root``), one
 ``.npy`` per (network, object), written atomically; an unreadable entry is rebuilt with a
 warning. Only networks loaded from a weights file are cached (a random or in-memory network is
 someone's experiment, not a reusable artefact).
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from waldo.atomic import default_cache_root, save_npy_atomic
+from atomic_files import default_cache_root, save_npy_atomic
 from waldo.matching import ModelCloud
 
 __all__ = ["network_digest", "embedding_path", "load_embedding", "store_embedding"]

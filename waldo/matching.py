@@ -1,27 +1,18 @@
 """The network's stages wired together, shared by inference (``waldo.pipeline``) and training
-(``waldo.train``): point clouds in normalised units, per-point embeddings, coarse matching,
+(``waldo.train.samples``): point clouds in normalised units, per-point embeddings, coarse matching,
 occlusion probabilities, dense sampling and dense matching.
 
 Normalised units: observed points are centred on their centroid and divided by the object
 radius; model points are divided by the radius. A pose (R, t) maps normalised model points to
 normalised observed points; ``t_mm = radius_mm * t + centroid_mm``.
 
-Training interface (for ``waldo/train``):
-
-    sample = build_training_sample(observation, object_model, R_gt, t_gt_mm, config, rng, views=...)
-    out = forward_train(net, [sample, ...], init_R, init_t, config, rng)   # init = GT + noise
-    y_o, y_m = nearest_neighbour_labels(obs_pts, model_pts, R_gt, t_gt)  # per block's point sets
-
-``out.coarse_logits`` / ``out.dense_logits`` hold every block's (B, 1+No, 1+Nm) logits (Eq. 1 /
-tau, token row and column at index 0); ``out.*_idx`` the sampled indices into the sample's
-``obs.points`` / ``model.points`` (so labels come from ``sample.obs.points[idx]``).
+The training samples and the training forward (every block's logits from given initial poses)
+are in ``waldo.train.samples``; they reuse these stages so training preprocesses exactly as
+inference does.
 """
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,7 +25,7 @@ from waldo.errors import ObservationError
 from waldo.geometry import ball_query
 from waldo.hypotheses import token_probabilities
 from waldo.model.network import WaldoNet
-from waldo.observation import ProcessedObservation, masked_crop, process_observation
+from waldo.observation import ProcessedObservation, masked_crop
 from waldo.prior import (
     REGISTRATIONS,
     RegistrationPrior,
@@ -50,26 +41,22 @@ from waldo.sampling import (
     sample_without_replacement,
     weighted_farthest_point_sampling,
 )
-from waldo.types import ObjectModel, Observation
+from waldo.types import ObjectModel
 
 __all__ = [
     "ObservedCloud",
     "ModelCloud",
     "DenseSet",
-    "TrainingSample",
-    "TrainingOutputs",
     "observed_cloud",
     "model_cloud",
     "images_to_tensor",
+    "as_tensor",
     "embed_observation",
     "embed_model",
     "visibility_from_coarse",
     "select_dense",
     "dense_set",
     "dense_logits_under_poses",
-    "build_training_sample",
-    "forward_train",
-    "TemplateFeatureCache",
     "observation_prior",
     "observation_registrations",
     "prior_pose_tensors",
@@ -189,7 +176,8 @@ def images_to_tensor(images: np.ndarray, device: torch.device | str = "cpu") -> 
     return torch.from_numpy(np.ascontiguousarray(images)).to(device).permute(0, 3, 1, 2).float() / 255.0
 
 
-def _t(x: np.ndarray, device: torch.device | str) -> torch.Tensor:
+def as_tensor(x: np.ndarray, device: torch.device | str) -> torch.Tensor:
+    """A contiguous copy of ``x`` as a tensor on ``device`` (dtype kept)."""
     return torch.as_tensor(np.ascontiguousarray(x), device=device)
 
 
@@ -198,8 +186,8 @@ def embed_observation(net: WaldoNet, obs: ObservedCloud, device: torch.device | 
     fmap = net.encode_images(images_to_tensor(obs.crop[None], device))
     N = len(obs.points)
     return net.point_features(
-        fmap, torch.zeros(1, N, dtype=torch.long, device=device), _t(obs.uv, device)[None], _t(obs.rgb, device)[None],
-        _t(obs.descriptors, device)[None],
+        fmap, torch.zeros(1, N, dtype=torch.long, device=device), as_tensor(obs.uv, device)[None], as_tensor(obs.rgb, device)[None],
+        as_tensor(obs.descriptors, device)[None],
     )
 
 
@@ -209,8 +197,8 @@ def embed_model(net: WaldoNet, model: ModelCloud, device: torch.device | str = "
     maps = [net.encode_images(images_to_tensor(model.crops[i : i + chunk], device)) for i in range(0, len(model.crops), chunk)]
     fmap = torch.cat(maps, dim=0)
     return net.point_features(
-        fmap, _t(model.view, device)[None], _t(model.uv, device)[None], _t(model.rgb, device)[None],
-        _t(model.descriptors, device)[None],
+        fmap, as_tensor(model.view, device)[None], as_tensor(model.uv, device)[None], as_tensor(model.rgb, device)[None],
+        as_tensor(model.descriptors, device)[None],
     )
 
 
@@ -280,7 +268,7 @@ def dense_set(
     m = config.matcher
     groups = tuple(ball_query(points, r, s) for r, s in zip(m.sa_radii, m.sa_samples, strict=True))
     sparse = farthest_point_sampling(points, m.sparse_points, rng)
-    geo = net.dense_geometry(_t(points[sparse], device)[None], _t(normals[sparse], device)[None])
+    geo = net.dense_geometry(as_tensor(points[sparse], device)[None], as_tensor(normals[sparse], device)[None])
     return DenseSet(points=points, normals=normals, emb=emb, groups=groups, sparse=sparse, geo=geo)
 
 
@@ -299,8 +287,8 @@ def dense_logits_under_poses(
     (q = R^T (p - t)) before the positional encoding.
     """
     B = R.shape[0]
-    p = _t(obs.points, device).float()
-    n = _t(obs.normals, device).float()
+    p = as_tensor(obs.points, device).float()
+    n = as_tensor(obs.normals, device).float()
     q = (p[None] - t[:, None]) @ R  # row-vector form of R^T (p - t)
     qn = n[None] @ R
 
@@ -309,10 +297,10 @@ def dense_logits_under_poses(
 
     # model-side tensors and the sparse geometry keep batch 1: shared by all hypotheses
     return net.dense_logits(
-        obs.emb, q, qn, [ex(_t(g, device)[None]) for g in obs.groups],
-        model.emb, _t(model.points, device)[None].float(), _t(model.normals, device)[None].float(),
-        [_t(g, device)[None] for g in model.groups],
-        ex(_t(obs.sparse, device)[None]), ex(_t(model.sparse, device)[None]), obs.geo, model.geo,
+        obs.emb, q, qn, [ex(as_tensor(g, device)[None]) for g in obs.groups],
+        model.emb, as_tensor(model.points, device)[None].float(), as_tensor(model.normals, device)[None].float(),
+        [as_tensor(g, device)[None] for g in model.groups],
+        ex(as_tensor(obs.sparse, device)[None]), ex(as_tensor(model.sparse, device)[None]), obs.geo, model.geo,
         all_blocks=all_blocks,
     )
 
@@ -374,211 +362,4 @@ def prior_pose_tensors(
     R = np.stack([np.eye(3) if p is None else np.asarray(p.R) for p in priors]).astype(np.float32)
     t = np.stack([np.zeros(3) if p is None else np.asarray(p.t) for p in priors]).astype(np.float32)
     found = np.asarray([0.0 if p is None or not p.found else 1.0 for p in priors], dtype=np.float32)
-    return _t(R, device), _t(t, device), _t(found, device)
-
-
-@dataclass(frozen=True)
-class TrainingSample:
-    """One training instance: clouds plus the ground-truth pose in normalised units
-    (p_obs = R_gt p_model + t_gt), and the registration prior when the network reads one."""
-
-    obs: ObservedCloud
-    model: ModelCloud
-    R_gt: np.ndarray
-    t_gt: np.ndarray
-    obj_id: int
-    prior: RegistrationPrior | None = None
-
-
-def build_training_sample(
-    observation: Observation,
-    model: ObjectModel,
-    R_gt: np.ndarray,
-    t_gt_mm: np.ndarray,
-    config: WaldoConfig,
-    rng: np.random.Generator,
-    views: np.ndarray | None = None,
-) -> TrainingSample | None:
-    """Preprocess one (observation, object model, GT pose) exactly as inference does.
-
-    ``views`` restricts the model cloud to some templates (view augmentation, and fewer backbone
-    passes per step). Returns None when the observation has nothing to estimate (empty mask /
-    no valid depth).
-    """
-    processed = process_observation(
-        observation, model.radius_mm, rng, config.backbone.image_size,
-        radius_filter_scale=config.pipeline.radius_filter_scale,
-    )
-    if isinstance(processed, str):
-        return None
-    radii = config.matcher.descriptor_radii
-    obs = observed_cloud(processed, config.pipeline.observed_points, rng, radii)
-    mdl = model_cloud(model, config.pipeline.model_points, config.backbone.image_size, rng, views, radii)
-    t_norm = (np.asarray(t_gt_mm, dtype=np.float64) - obs.centroid_mm) / obs.radius_mm
-    prior = observation_prior(obs, model, config, rng)
-    return TrainingSample(
-        obs=obs, model=mdl, R_gt=np.asarray(R_gt, dtype=np.float64), t_gt=t_norm, obj_id=model.obj_id, prior=prior
-    )
-
-
-class TemplateFeatureCache:
-    """Feature maps of template crops under a frozen backbone, keyed by the crop's bytes (a bounded
-    LRU: ``capacity`` maps of C x h x w floats each, ~100 kB at 224 px)."""
-
-    def __init__(self, capacity: int = 4096) -> None:
-        self.capacity = capacity
-        self._maps: OrderedDict[bytes, torch.Tensor] = OrderedDict()
-
-    def get(self, key: bytes) -> torch.Tensor | None:
-        hit = self._maps.get(key)
-        if hit is not None:
-            self._maps.move_to_end(key)
-        return hit
-
-    def put(self, key: bytes, fmap: torch.Tensor) -> None:
-        self._maps[key] = fmap
-        while len(self._maps) > self.capacity:
-            self._maps.popitem(last=False)
-
-
-def _cached_template_maps(
-    net: WaldoNet, crops: np.ndarray, cache: TemplateFeatureCache, device: torch.device | str
-) -> torch.Tensor:
-    keys = [hashlib.blake2b(np.ascontiguousarray(c).tobytes(), digest_size=16).digest() for c in crops]
-    maps: list[torch.Tensor | None] = [cache.get(k) for k in keys]
-    todo = [i for i, fm in enumerate(maps) if fm is None]
-    if todo:
-        with torch.no_grad():
-            new = net.encode_images(images_to_tensor(crops[todo], device))
-        for j, i in enumerate(todo):
-            maps[i] = new[j]
-            cache.put(keys[i], new[j])
-    return torch.stack([fm for fm in maps if fm is not None])
-
-
-@dataclass(frozen=True)
-class TrainingOutputs:
-    """Every block's logits and the sampled indices of a training batch.
-
-    coarse_logits / dense_logits: tuples of (B, 1+N, 1+N) tensors; *_coarse_idx (B, Nc) and
-    *_dense_idx (B, Nd) int64 numpy indices into the samples' obs/model point arrays.
-    """
-
-    coarse_logits: tuple[torch.Tensor, ...]
-    dense_logits: tuple[torch.Tensor, ...]
-    obs_coarse_idx: np.ndarray
-    model_coarse_idx: np.ndarray
-    obs_dense_idx: np.ndarray
-    model_dense_idx: np.ndarray
-
-
-def forward_train(
-    net: WaldoNet,
-    samples: list[TrainingSample],
-    init_R: np.ndarray,
-    init_t: np.ndarray,
-    config: WaldoConfig,
-    rng: np.random.Generator,
-    device: torch.device | str = "cpu",
-    template_cache: TemplateFeatureCache | None = None,
-    with_dense: bool = True,
-) -> TrainingOutputs:
-    """Full forward of a batch with every block's logits; the dense stage runs from the given
-    initial poses (B, 3, 3) / (B, 3) (normalised; GT plus noise in training). Dense sets are
-    sampled as at inference (from the detached coarse probabilities).
-
-    A frozen backbone (no parameter requires grad) runs without gradients, and with a
-    ``template_cache`` each template crop goes through it once per run: a template's crop is the
-    same in every sample of its object, so its feature map is too. ``with_dense=False`` stops
-    after the coarse stage (``dense_logits`` empty, dense indices of width 0): a coarse-only phase."""
-    m = config.matcher
-    B = len(samples)
-    frozen = not any(p.requires_grad for p in net.backbone.parameters())
-    backbone_grad = torch.no_grad if frozen else contextlib.nullcontext
-    with backbone_grad():
-        obs_maps = net.encode_images(images_to_tensor(np.stack([s.obs.crop for s in samples]), device))
-    model_crops, offsets = [], []
-    for s in samples:
-        offsets.append(sum(len(c) for c in model_crops))
-        model_crops.append(s.model.crops)
-    crops = np.concatenate(model_crops)
-    if frozen and template_cache is not None:
-        model_maps = _cached_template_maps(net, crops, template_cache, device)
-    else:
-        with backbone_grad():
-            model_maps = net.encode_images(images_to_tensor(crops, device))
-    No = len(samples[0].obs.points)
-    emb_o = net.point_features(
-        obs_maps, torch.arange(B, device=device)[:, None].expand(B, No),
-        _t(np.stack([s.obs.uv for s in samples]), device), _t(np.stack([s.obs.rgb for s in samples]), device),
-        _t(np.stack([s.obs.descriptors for s in samples]), device),
-    )
-    emb_m = net.point_features(
-        model_maps, _t(np.stack([s.model.view + off for s, off in zip(samples, offsets, strict=True)]), device),
-        _t(np.stack([s.model.uv for s in samples]), device), _t(np.stack([s.model.rgb for s in samples]), device),
-        _t(np.stack([s.model.descriptors for s in samples]), device),
-    )
-    ci_o = np.stack([farthest_point_sampling(s.obs.points, m.coarse_points, rng) for s in samples])
-    ci_m = np.stack([farthest_point_sampling(s.model.points, m.coarse_points, rng) for s in samples])
-
-    def gather(x: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
-        it = _t(idx, device)
-        return torch.gather(x, 1, it[..., None].expand(*it.shape, x.shape[-1]))
-
-    P_o = _t(np.stack([s.obs.points for s in samples]), device)
-    N_o = _t(np.stack([s.obs.normals for s in samples]), device)
-    P_m = _t(np.stack([s.model.points for s in samples]), device)
-    N_m = _t(np.stack([s.model.normals for s in samples]), device)
-    prior_o = prior_m = None
-    if m.registration_prior:
-        feats = []
-        for b, s in enumerate(samples):
-            if s.prior is None:
-                raise ValueError("this network reads a registration prior; build its samples with the same config")
-            feats.append(coarse_prior_features(s.prior, s.obs.points, s.model.points, ci_o[b], ci_m[b]))
-        prior_o = _t(np.stack([f[0] for f in feats]), device)
-        prior_m = _t(np.stack([f[1] for f in feats]), device)
-    coarse = net.coarse_logits(
-        gather(emb_o, ci_o), gather(P_o, ci_o), gather(N_o, ci_o), gather(emb_m, ci_m), gather(P_m, ci_m), gather(N_m, ci_m),
-        prior_o=prior_o, prior_m=prior_m,
-        prior_pose=prior_pose_tensors([s.prior for s in samples], device) if m.prior_kernel else None,
-    )
-    if not with_dense:
-        empty = np.zeros((B, 0), dtype=np.int64)
-        return TrainingOutputs(
-            coarse_logits=tuple(coarse), dense_logits=(), obs_coarse_idx=ci_o, model_coarse_idx=ci_m,
-            obs_dense_idx=empty, model_dense_idx=empty,
-        )
-    di_o, di_m, sp_o, sp_m = [], [], [], []
-    groups_o: list[list[np.ndarray]] = [[] for _ in m.sa_radii]
-    groups_m: list[list[np.ndarray]] = [[] for _ in m.sa_radii]
-    for b, s in enumerate(samples):
-        vis_o, vis_m = visibility_from_coarse(
-            coarse[-1][b], s.obs.points[ci_o[b]], s.model.points[ci_m[b]], s.obs.points, s.model.points, config.pipeline.interpolation_k
-        )
-        d_o = select_dense(s.obs.points, vis_o, m.dense_points, config, rng)
-        d_m = select_dense(s.model.points, vis_m, m.dense_points, config, rng)
-        di_o.append(d_o)
-        di_m.append(d_m)
-        sp_o.append(farthest_point_sampling(s.obs.points[d_o], m.sparse_points, rng))
-        sp_m.append(farthest_point_sampling(s.model.points[d_m], m.sparse_points, rng))
-        for g, (r, ns) in enumerate(zip(m.sa_radii, m.sa_samples, strict=True)):
-            groups_o[g].append(ball_query(s.obs.points[d_o], r, ns))
-            groups_m[g].append(ball_query(s.model.points[d_m], r, ns))
-    di_o_a, di_m_a = np.stack(di_o), np.stack(di_m)
-    sp_o_a, sp_m_a = np.stack(sp_o), np.stack(sp_m)
-    R0 = _t(np.asarray(init_R, dtype=np.float32), device)
-    t0 = _t(np.asarray(init_t, dtype=np.float32), device)
-    pd_o, nd_o = gather(P_o, di_o_a), gather(N_o, di_o_a)
-    pd_m, nd_m = gather(P_m, di_m_a), gather(N_m, di_m_a)
-    geo_o = net.dense_geometry(gather(pd_o, sp_o_a), gather(nd_o, sp_o_a))
-    geo_m = net.dense_geometry(gather(pd_m, sp_m_a), gather(nd_m, sp_m_a))
-    dense = net.dense_logits(
-        gather(emb_o, di_o_a), (pd_o - t0[:, None]) @ R0, nd_o @ R0, [_t(np.stack(g), device) for g in groups_o],
-        gather(emb_m, di_m_a), pd_m, nd_m, [_t(np.stack(g), device) for g in groups_m],
-        _t(sp_o_a, device), _t(sp_m_a, device), geo_o, geo_m, all_blocks=True,
-    )
-    return TrainingOutputs(
-        coarse_logits=tuple(coarse), dense_logits=tuple(dense),
-        obs_coarse_idx=ci_o, model_coarse_idx=ci_m, obs_dense_idx=di_o_a, model_dense_idx=di_m_a,
-    )
+    return as_tensor(R, device), as_tensor(t, device), as_tensor(found, device)

@@ -25,7 +25,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from waldo.atomic import cache_folder_problem, default_cache_root, save_npz_atomic
+from atomic_files import cache_folder_problem, default_cache_root, save_npz_atomic
 from waldo.errors import ModelError
 from waldo.geometry import backproject_pixels, depth_normals
 from waldo.sampling import farthest_point_sampling

@@ -9,9 +9,9 @@ from waldo.config import PRESET_WEIGHTS, preset
 from waldo.depth_refinement import icp_refine
 from waldo.errors import WaldoError
 from waldo.geometry import rotation_angle_deg
-from waldo.matching import build_training_sample
 from waldo.pipeline import WaldoEstimator
 from waldo.prior import model_reference
+from waldo.train.samples import build_training_sample
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ from conftest import with_tiny_backbone
 
 from waldo.config import preset
 from waldo.errors import ObservationError, WaldoError
-from waldo.matching import build_training_sample, coarse_prior_features, forward_train
+from waldo.matching import coarse_prior_features
 from waldo.model.factory import build_network
 from waldo.prior import (
     PRIOR_DIM,
@@ -18,6 +18,7 @@ from waldo.prior import (
     prior_features,
     registration_prior,
 )
+from waldo.train.samples import build_training_sample, forward_train
 
 # the patterned box's geometric symmetries (180 degrees about each axis)
 _BOX_SYMS = [np.diag(d) for d in ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))]

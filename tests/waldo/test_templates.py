@@ -1,3 +1,8 @@
+import multiprocessing as mp
+import time
+from pathlib import Path
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -10,6 +15,7 @@ from waldo.templates import (
     mesh_content_hash,
     opposing_pairs,
     prepare_object_model,
+    save_object_model,
 )
 
 
@@ -80,3 +86,35 @@ def test_a_cache_folder_that_is_a_file_is_refused_before_rendering(renderer, tmp
     with pytest.raises(ModelError, match=f"WALDO_BENCH_CACHE={blocker} .*lies under .*which is a file"):
         prepare_object_model(patterned_box(seed=8), 3, counting)
     assert counting.calls == 0 and blocker.read_text() == "x"
+
+
+def _write_repeatedly(source: str, target: str, times: int, barrier: Any) -> None:
+    model = load_object_model(Path(source))
+    barrier.wait(timeout=60)  # both writers begin together
+    for _ in range(times):
+        save_object_model(model, Path(target))
+
+
+def test_two_processes_racing_on_one_template_entry(renderer, tmp_path):
+    settings = TemplateSettings(image_px=64, n_points=512, points_per_view=50)
+    model = prepare_object_model(patterned_box(seed=3), 5, renderer, settings=settings, cache_dir=tmp_path / "src")
+    source = next((tmp_path / "src").glob("*.npz"))
+    target = tmp_path / "cache" / source.name
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(2)
+    writers = [ctx.Process(target=_write_repeatedly, args=(str(source), str(target), 40, barrier)) for _ in range(2)]
+    for w in writers:
+        w.start()
+    reads = 0
+    while any(w.is_alive() for w in writers):
+        if target.is_file():
+            loaded = load_object_model(target)  # never half a file: ModelError would fail the test
+            np.testing.assert_array_equal(loaded.points_mm, model.points_mm)
+            reads += 1
+        time.sleep(0.002)  # leave the two cores to the writers
+    for w in writers:
+        w.join()
+    assert [w.exitcode for w in writers] == [0, 0]
+    assert reads > 0
+    assert sorted(p.name for p in target.parent.iterdir()) == [target.name]  # no temporary file left behind
+    np.testing.assert_array_equal(load_object_model(target).points_mm, model.points_mm)

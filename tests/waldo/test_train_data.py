@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from train_fixtures import TinyWorld, tiny_config, tiny_world_factory
 
-from waldo.augment import AugmentConfig
 from waldo.errors import ConfigError
 from waldo.geometry import rotation_angle_deg
+from waldo.train.augment import AugmentConfig
 from waldo.train.data import BatchStream, DataConfig, make_batch, noisy_pose
 
 

@@ -6,11 +6,12 @@ import pytest
 import torch
 from train_fixtures import tiny_config, tiny_world_factory
 
-from waldo.augment import AugmentConfig
 from waldo.checkpoint import load_checkpoint
 from waldo.errors import ConfigError
+from waldo.train.augment import AugmentConfig
+from waldo.train.curves import CURVE_COLUMNS, read_curves
 from waldo.train.data import DataConfig
-from waldo.train.loop import CURVE_COLUMNS, TrainConfig, read_curves, train
+from waldo.train.loop import TrainConfig, train
 
 
 @pytest.fixture(scope="module")

@@ -9,12 +9,13 @@ import pytest
 import torch
 from train_fixtures import tiny_config, tiny_world_factory
 
-from waldo.augment import AugmentConfig
 from waldo.config import preset
 from waldo.model.factory import build_network
 from waldo.prior import NO_PRIOR, RegistrationPrior
+from waldo.train.augment import AugmentConfig
+from waldo.train.curves import read_validation
 from waldo.train.data import DataConfig, make_batch
-from waldo.train.loop import TrainConfig, read_validation, train, train_step
+from waldo.train.loop import TrainConfig, train, train_step
 from waldo.train.validation import (
     METRICS,
     _occlusion_metrics,

@@ -3,9 +3,9 @@
 Training (``waldo/train``) and inference share these entry points:
 
 * ``build_network(config) -> WaldoNet`` (random initialisation, seeded by ``seed``).
-* ``waldo.matching.build_training_sample(observation, object_model, R_gt, t_gt_mm, config, rng,
+* ``waldo.train.samples.build_training_sample(observation, object_model, R_gt, t_gt_mm, config, rng,
   views=None)`` -> ``TrainingSample`` (or None when the mask is empty / has no depth).
-* ``waldo.matching.forward_train(net, samples, init_R, init_t, config, rng)`` ->
+* ``waldo.train.samples.forward_train(net, samples, init_R, init_t, config, rng)`` ->
   ``TrainingOutputs`` with every coarse and dense block's logits (B, 1+No, 1+Nm) (Eq. 1 / tau;
   row 0 = observation-side token, column 0 = model-side token) and the sampled coarse/dense
   indices into ``sample.obs.points`` / ``sample.model.points``.

@@ -36,18 +36,18 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from waldo.augment import (
+from waldo.config import WaldoConfig
+from waldo.errors import ConfigError, WaldoError
+from waldo.prior import NO_PRIOR
+from waldo.train.augment import (
     AugmentConfig,
     augment_observation,
     opposing_view_pairs,
     select_views,
     template_view_dirs,
 )
-from waldo.config import WaldoConfig
-from waldo.errors import ConfigError, WaldoError
-from waldo.matching import TrainingSample, build_training_sample
-from waldo.prior import NO_PRIOR
 from waldo.train.loss import symmetry_transforms
+from waldo.train.samples import TrainingSample, build_training_sample
 from waldo.types import ObjectModel, Observation
 
 __all__ = [

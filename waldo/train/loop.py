@@ -15,11 +15,13 @@ Files in the output folder:
 
 The learning rate warms up linearly over ``warmup_steps`` and then stays constant, so a run can
 be extended with more steps on resume without changing the steps already taken.
+
+The curves' files are written and plotted by ``waldo.train.curves``; the checkpoint's format, its
+save and load, and forks from a parent run by ``waldo.train.state``.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import logging
@@ -41,48 +43,31 @@ import torch
 import torch._dynamo  # noqa: F401, E402  (order matters, see above)
 from tqdm import tqdm
 
-from waldo.atomic import atomic_open, temp_path_for, write_text_atomic
-from waldo.augment import AugmentConfig
-from waldo.checkpoint import architecture_mismatch, save_checkpoint
+from atomic_files import write_text_atomic
+from waldo.checkpoint import save_checkpoint
 from waldo.config import WaldoConfig, config_from_dict, config_to_dict
-from waldo.errors import ConfigError, WeightsError
-from waldo.matching import TemplateFeatureCache, forward_train
+from waldo.errors import ConfigError
 from waldo.model.factory import build_network, count_parameters
+from waldo.train.augment import AugmentConfig
+from waldo.train.curves import CURVE_COLUMNS, plot_curves, write_curves, write_validation
 from waldo.train.data import BatchStream, DataConfig, TrainBatch, TrainingWorld
 from waldo.train.loss import BlockLogits, LossBreakdown, LossConfig, multi_block_loss
+from waldo.train.samples import TemplateFeatureCache, forward_train
+from waldo.train.state import (
+    CHECKPOINT_FORMAT,
+    EXECUTION_FIELDS,
+    PRIOR_KERNEL_PARAMS,
+    PRIOR_MODULES,
+    dict_diff,
+    fork_state,
+    load_state,
+    save_state,
+)
 from waldo.train.validation import METRICS_VERSION, ValidationSet, describe_corr, diagnostics_config, evaluate
 
-__all__ = ["TrainConfig", "TrainResult", "CURVE_COLUMNS", "train", "train_step", "plot_curves", "read_curves"]
+__all__ = ["TrainConfig", "TrainResult", "COARSE_MODULES", "DENSE_MODULES", "train", "train_step"]
 
 logger = logging.getLogger(__name__)
-
-CHECKPOINT_FORMAT = "waldo-train-state-v1"
-
-#: TrainConfig fields that change how a run executes, not what its steps compute (batches depend
-#: only on (seed, step)), so a run may resume or fork with other values of these.
-EXECUTION_FIELDS: frozenset[str] = frozenset(
-    {"steps", "workers", "prefetch", "torch_threads", "checkpoint_every", "device", "validate_every"}
-)
-
-#: Columns of curves.csv, in order.
-CURVE_COLUMNS: tuple[str, ...] = (
-    "step",
-    "lr",
-    "loss",
-    "loss_coarse",
-    "loss_dense",
-    "row_acc_coarse",
-    "fg_match_acc_coarse",
-    "bg_acc_coarse",
-    "fg_frac_coarse",
-    "row_acc_dense",
-    "fg_match_acc_dense",
-    "bg_acc_dense",
-    "fg_frac_dense",
-    "visib_fract",
-    "step_s",
-    "data_wait_s",
-)
 
 
 @dataclass(frozen=True)
@@ -150,11 +135,6 @@ class TrainResult:
     weights_path: Path
 
 
-#: the registration prior's kernel: its per-block gains and its width (two scalars, no weight decay)
-PRIOR_KERNEL_PARAMS = ("prior_gain", "prior_log_sigma")
-#: the registration prior's parameters: its embedding and its kernel (new in a graft, so they learn
-#: at ``prior_lr_mult``)
-PRIOR_MODULES = ("prior_embed.", *PRIOR_KERNEL_PARAMS)
 #: what ``stages="coarse"`` trains: the coarse matcher and its inputs of its own. The point
 #: embedding also feeds the dense stage, so it stays frozen with it (training it on the coarse loss
 #: alone moved the dense stage's inputs: unseen dense corr 0.59 -> 0.56 in 100 steps).
@@ -242,160 +222,6 @@ def train_step(
     return loss
 
 
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    with atomic_open(path, "wb") as fh:
-        torch.save(obj, fh)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    write_text_atomic(path, text)
-
-
-def _write_curves(path: Path, rows: list[list[float]]) -> None:
-    with atomic_open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(CURVE_COLUMNS)
-        for row in rows:
-            w.writerow([int(row[0])] + [f"{v:.6g}" for v in row[1:]])
-
-
-def read_curves(path: str | Path) -> dict[str, np.ndarray]:
-    """curves.csv as column name -> (steps,) float array."""
-    with Path(path).open() as f:
-        rows = list(csv.reader(f))
-    header, body = rows[0], rows[1:]
-    data = np.array([[float(v) for v in r] for r in body], dtype=np.float64).reshape(-1, len(header))
-    return {name: data[:, i] for i, name in enumerate(header)}
-
-
-#: The validation diagnostics written per set into validation.csv (and plotted), last block of each stage.
-VALIDATION_COLUMNS: tuple[str, ...] = (
-    "coarse_corr_acc", "coarse_bal_acc", "coarse_occ_auc", "coarse_loss_frac",
-    "dense_corr_acc", "dense_bal_acc", "dense_occ_auc", "dense_loss_frac",
-    "coarse_corr_acc_no_prior", "coarse_corr_acc_prior_only", "coarse_occ_auc_no_prior",
-)
-
-
-def _write_validation(path: Path, rows: list[dict[str, Any]]) -> None:
-    """validation.csv: one row per (step, set) with every metric of every block and its SE."""
-    keys = sorted({k for r in rows for k in r} - {"step", "set"})
-    with atomic_open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["step", "set", *keys])
-        for r in rows:
-            w.writerow([int(r["step"]), r["set"], *(f"{float(r.get(k, math.nan)):.6g}" for k in keys)])
-
-
-def read_validation(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
-    """validation.csv as set name -> column -> (evaluations,) array (``step`` included)."""
-    with Path(path).open() as f:
-        rows = list(csv.reader(f))
-    header, body = rows[0], rows[1:]
-    out: dict[str, dict[str, list[float]]] = {}
-    for r in body:
-        d = out.setdefault(r[1], {k: [] for k in header if k != "set"})
-        for k, v in zip(header, r, strict=True):
-            if k != "set":
-                d[k].append(float(v))
-    return {name: {k: np.asarray(v) for k, v in cols.items()} for name, cols in out.items()}
-
-
-def _smooth(y: np.ndarray, window: int) -> np.ndarray:
-    if len(y) < 2 or window <= 1:
-        return y
-    ok = np.isfinite(y)
-    y0 = np.where(ok, y, 0.0)
-    k = np.ones(window)
-    num = np.convolve(y0, k, mode="full")[: len(y)]
-    den = np.convolve(ok.astype(float), k, mode="full")[: len(y)]
-    return np.where(den > 0, num / np.maximum(den, 1), np.nan)
-
-
-#: The fourth panel: what the network matches without the prior, with it, and what the prior alone gives.
-_CORR_CURVES: tuple[tuple[str, str, str], ...] = (
-    ("coarse_corr_acc_no_prior", "tab:blue", "network, prior withheld"),
-    ("coarse_corr_acc_prior", "tab:red", "network with prior"),
-    ("coarse_corr_acc_prior_only", "tab:grey", "prior alone"),
-)
-
-
-def plot_curves(csv_path: str | Path, png_path: str | Path, title: str = "") -> Path:
-    """Plot losses and accuracy proxies (raw, faint, and a trailing moving average) to a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    c = read_curves(csv_path)
-    steps = c["step"]
-    window = max(1, len(steps) // 20)
-    val_path = Path(csv_path).with_name("validation.csv")
-    val = read_validation(val_path) if val_path.is_file() else {}
-    # metrics version 4: the network with and without the prior beside the prior alone
-    three = any("coarse_corr_acc_no_prior" in cols for cols in val.values())
-    panels = 2 + bool(val) + three
-    fig, axes = plt.subplots(1, panels, figsize=(5.5 * panels, 4))
-    ax1, ax2 = axes[0], axes[1]
-    for name, colour in (("loss", "k"), ("loss_coarse", "tab:blue"), ("loss_dense", "tab:orange")):
-        ax1.plot(steps, c[name], color=colour, alpha=0.2, lw=0.8)
-        ax1.plot(steps, _smooth(c[name], window), color=colour, label=name)
-    ax1.set_xlabel("step")
-    ax1.set_ylabel("loss (sum over blocks)")
-    ax1.legend()
-    ax1.grid(alpha=0.3)
-    for name, colour in (
-        ("fg_match_acc_coarse", "tab:blue"),
-        ("fg_match_acc_dense", "tab:orange"),
-        ("bg_acc_coarse", "tab:green"),
-        ("row_acc_coarse", "tab:purple"),
-    ):
-        ax2.plot(steps, c[name], color=colour, alpha=0.2, lw=0.8)
-        ax2.plot(steps, _smooth(c[name], window), color=colour, label=name)
-    ax2.set_xlabel("step")
-    ax2.set_ylabel("accuracy proxy (last block)")
-    ax2.set_ylim(0, 1)
-    ax2.legend(fontsize=8)
-    ax2.grid(alpha=0.3)
-    if val:
-        ax3 = axes[2]
-        styles = {"seen": "-", "unseen": "--"}
-        for name, cols in val.items():
-            ls = styles.get(name, ":")
-            for metric, colour in (
-                ("coarse_corr_acc", "tab:blue"), ("dense_corr_acc", "tab:orange"),
-                ("coarse_bal_acc", "tab:green"), ("coarse_occ_auc", "tab:purple"), ("coarse_loss_frac", "tab:red"),
-            ):
-                if metric in cols:
-                    ax3.plot(cols["step"], cols[metric], ls, color=colour, marker=".", label=f"{name} {metric}")
-        ax3.axhline(1.0, color="grey", lw=0.5)
-        ax3.set_xlabel("step")
-        ax3.set_ylabel("validation (last block; loss / no-information level)")
-        ax3.set_ylim(0, 1.7)  # an untrained network's loss sits near 1.6x the no-information level
-        ax3.legend(fontsize=7)
-        ax3.grid(alpha=0.3)
-    if three:
-        ax4 = axes[3]
-        for name, cols in val.items():
-            ls = {"seen": "-", "unseen": "--"}.get(name, ":")
-            for metric, colour, label in _CORR_CURVES:
-                if metric in cols:  # rows of older metric versions are NaN and leave gaps
-                    ax4.plot(cols["step"], cols[metric], ls, color=colour, marker=".", label=f"{name} {label}")
-        ax4.set_xlabel("step")
-        ax4.set_ylabel("validation coarse corr_acc (last block)")
-        ax4.set_ylim(0, 1)
-        ax4.legend(fontsize=7)
-        ax4.grid(alpha=0.3)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    png_path = Path(png_path)
-    tmp = temp_path_for(png_path).with_suffix(".tmp.png")  # matplotlib picks the format from the suffix
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, png_path)
-    return png_path
-
-
 def _machine() -> dict[str, Any]:
     info: dict[str, Any] = {
         "platform": platform.platform(),
@@ -474,16 +300,16 @@ def train(
     cfg_dict, waldo_dict = cfg.to_dict(), config_to_dict(waldo_cfg)
     fork_info: dict[str, Any] | None = None
     if init_from is not None and not ckpt_path.exists():
-        fork_info = _fork(Path(init_from), ckpt_path, cfg_dict, waldo_cfg)
+        fork_info = fork_state(Path(init_from), ckpt_path, cfg_dict, waldo_cfg)
         resume = True
     if ckpt_path.exists():
         if not resume:
             raise ConfigError(f"{ckpt_path} exists; pass --resume to continue that run or choose another --out")
-        state = _load_state(ckpt_path)
+        state = load_state(ckpt_path)
         saved_cfg = {k: v for k, v in state["train_config"].items() if k not in EXECUTION_FIELDS}
         now_cfg = {k: v for k, v in cfg_dict.items() if k not in EXECUTION_FIELDS}
         if saved_cfg != now_cfg:
-            detail = ", ".join(_dict_diff(saved_cfg, now_cfg))  # "field: the run's value -> this command's"
+            detail = ", ".join(dict_diff(saved_cfg, now_cfg))  # "field: the run's value -> this command's"
             raise ConfigError(
                 f"{ckpt_path} was made with other training settings ({detail}); "
                 "resume with the same settings or choose another --out"
@@ -492,7 +318,7 @@ def train(
             # The estimator's presets evolve with the code; a run continues with the config it
             # started with (stored in the checkpoint), so its steps stay consistent.
             saved_waldo = config_from_dict(state["waldo_config"])
-            changed = _dict_diff(state["waldo_config"], waldo_dict)
+            changed = dict_diff(state["waldo_config"], waldo_dict)
             logger.warning("resuming with the run's own estimator config; the requested one differs in %s", changed)
             waldo_cfg, waldo_dict = saved_waldo, state["waldo_config"]
             net = build_network(waldo_cfg, seed=cfg.seed).to(device)
@@ -530,10 +356,10 @@ def train(
         }
         if fork_info is not None:
             state["forked_from"] = fork_info
-        _atomic_torch_save(state, ckpt_path)
-        _write_curves(out / "curves.csv", rows)
+        save_state(state, ckpt_path)
+        write_curves(out / "curves.csv", rows)
         if val_rows:
-            _write_validation(out / "validation.csv", val_rows)
+            write_validation(out / "validation.csv", val_rows)
         if rows:
             plot_curves(out / "curves.csv", out / "curves.png", title=f"{cfg.preset}: step {step}")
 
@@ -613,142 +439,7 @@ def train(
         }
     weights = save_checkpoint(out / "final.pt", net.cpu(), waldo_cfg, meta=record)
     record_path = out / "run.json"
-    _atomic_text(record_path, json.dumps(record, indent=2, default=float))
+    write_text_atomic(record_path, json.dumps(record, indent=2, default=float))
     return TrainResult(out_dir=out, steps=int(record["steps"]), wall_s=float(record["wall_s"]), final=final, record_path=record_path, weights_path=weights)
 
 
-def _dict_diff(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
-    """Dotted keys whose values differ between two nested dicts."""
-    out = []
-    for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k), b.get(k)
-        if isinstance(va, dict) and isinstance(vb, dict):
-            out += _dict_diff(va, vb, f"{prefix}{k}.")
-        elif va != vb:
-            out.append(f"{prefix}{k}: {va!r} -> {vb!r}")
-    return out
-
-
-def _fork(parent: Path, ckpt_path: Path, cfg_dict: dict[str, Any], waldo_cfg: WaldoConfig) -> dict[str, Any]:
-    """Copy ``parent``'s training state into ``ckpt_path`` with this run's training config.
-
-    The network must have the parent's architecture; the fork then continues with the parent's
-    stored estimator config, as a resume does. Returns what the record keeps about the parent
-    (path, step, the training settings that differ).
-    """
-    if not parent.is_file():
-        raise ConfigError(f"--init-from {parent}: no such checkpoint (a run's checkpoint.pt, or shipped weights)")
-    state = _parent_state(parent, cfg_dict)
-    parent_waldo = config_from_dict(state["waldo_config"])
-    mismatch = architecture_mismatch(parent_waldo, waldo_cfg)
-    grafted: list[str] = []
-    added = [k for k in PRIOR_FIELDS if getattr(waldo_cfg.matcher, k) and not getattr(parent_waldo.matcher, k)]
-    if added and not architecture_mismatch(parent_waldo.replace(**{f"matcher.{k}": True for k in added}), waldo_cfg):
-        state, grafted = _graft_prior(state, parent_waldo, waldo_cfg)
-        mismatch = []
-    if mismatch:
-        raise ConfigError(
-            f"--init-from {parent}: its network differs in {mismatch}; "
-            "a fork continues the same network, so use the parent's preset/config"
-        )
-    parent_cfg = state["train_config"]
-    if parent_cfg.get("seed") != cfg_dict.get("seed"):
-        raise ConfigError(f"--init-from {parent}: parent seed {parent_cfg.get('seed')} != --seed {cfg_dict.get('seed')}")
-    if int(state["step"]) >= int(cfg_dict["steps"]):
-        raise ConfigError(f"--init-from {parent}: the parent is at step {state['step']}; pass --steps above it")
-    differs = [d for d in _dict_diff(parent_cfg, cfg_dict) if d.split(":")[0].split(".")[0] not in EXECUTION_FIELDS]
-    info = {"path": str(parent), "step": int(state["step"]), "differs": differs,
-            "optimizer_state": state["optimizer"] is not None}
-    if grafted:
-        info["grafted"] = grafted
-    state["train_config"] = cfg_dict
-    state["forked_from"] = info
-    _atomic_torch_save(state, ckpt_path)
-    logger.info("forked %s at step %d into %s (differs: %s)", parent, info["step"], ckpt_path.parent, differs or "nothing")
-    return info
-
-
-#: matcher fields a fork may switch on over its parent (``_graft_prior``)
-PRIOR_FIELDS = ("registration_prior", "prior_kernel")
-
-
-def _graft_prior(state: dict[str, Any], parent_waldo: WaldoConfig, waldo_cfg: WaldoConfig) -> tuple[dict[str, Any], list[str]]:
-    """A parent without (part of) the registration prior, grafted onto this run's network that
-    reads it: every parent parameter is kept and the prior's new parameters start at their
-    initialisation (the embedding's last layer at zero, so it adds nothing yet; the kernel at
-    ``PRIOR_GAIN_INIT`` / ``PRIOR_SIGMA_INIT``), and the optimiser starts afresh. The run continues
-    with the parent's estimator config plus the prior's fields (and this run's prior_runs)."""
-    d = config_to_dict(parent_waldo)
-    for k in PRIOR_FIELDS:
-        d["matcher"][k] = bool(d["matcher"].get(k, False) or getattr(waldo_cfg.matcher, k))
-    d["pipeline"]["prior_runs"] = waldo_cfg.pipeline.prior_runs
-    child_cfg = config_from_dict(d)
-    net = build_network(child_cfg, seed=0)
-    missing, unexpected = net.load_state_dict(state["model"], strict=False)
-    if unexpected or any(not k.startswith(PRIOR_MODULES) for k in missing):
-        raise ConfigError(f"cannot graft the registration prior: missing {missing[:5]}, unexpected {unexpected[:5]}")
-    state = dict(state, model=net.state_dict(), optimizer=None, waldo_config=d)
-    return state, sorted(missing)
-
-
-def _parent_state(parent: Path, cfg_dict: dict[str, Any]) -> dict[str, Any]:
-    """A training state from a run's checkpoint.pt, or from network-only weights
-    (``waldo.checkpoint`` format, e.g. ``waldo/weights/waldo.pt``): then the optimiser starts
-    afresh (AdamW moments rebuild within a few dozen steps) and the step counter continues from
-    the weights' recorded steps, so the data stream goes on where the weights' run stopped."""
-    try:
-        payload = torch.load(parent, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for truncated/corrupt files
-        raise WeightsError(f"--init-from {parent} cannot be read ({type(exc).__name__}: {exc})") from exc
-    if isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT:
-        return payload
-    from waldo.checkpoint import FORMAT as WEIGHTS_FORMAT
-
-    if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
-        raise WeightsError(f"--init-from {parent}: neither a training checkpoint nor waldo weights")
-    meta = payload.get("meta", {})
-    steps = meta.get("steps")
-    if not isinstance(steps, int):
-        raise WeightsError(f"--init-from {parent}: the weights record no training steps (meta.steps)")
-    return {
-        "format": CHECKPOINT_FORMAT,
-        "step": steps,
-        "model": payload["state_dict"],
-        "optimizer": None,
-        "torch_rng": torch.get_rng_state(),
-        "train_config": meta.get("train_config", cfg_dict),
-        "waldo_config": payload["config"],
-        "curves": _weights_curves(parent, steps),
-        "wall_s": float(meta.get("wall_s", 0.0)),
-    }
-
-
-def _weights_curves(weights: Path, steps: int) -> list[list[float]]:
-    """The curves that came with network-only weights, so a fork's curves show the whole history:
-    ``<name>_curves.csv`` beside shipped weights (``waldo/weights/waldo_curves.csv``) or a run's
-    ``curves.csv`` beside its ``final.pt``; rows of steps below ``steps`` only. [] when there are
-    none, or their columns are not this version's (the fork's curves then start at its first step)."""
-    for path in (weights.with_name(f"{weights.stem}_curves.csv"), weights.with_name("curves.csv")):
-        if not path.is_file():
-            continue
-        try:
-            curves = read_curves(path)
-        except (OSError, ValueError) as exc:
-            logger.warning("ignoring %s: %s", path, exc)
-            return []
-        if tuple(curves) != CURVE_COLUMNS:
-            logger.warning("ignoring %s: its columns are not this version's curves columns", path)
-            return []
-        table = np.stack([curves[n] for n in CURVE_COLUMNS], axis=1)
-        return [list(map(float, r)) for r in table if r[0] < steps]
-    return []
-
-
-def _load_state(path: Path) -> dict[str, Any]:
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for truncated/corrupt files
-        raise WeightsError(f"training checkpoint {path} cannot be read ({type(exc).__name__}: {exc}); delete it to restart") from exc
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise WeightsError(f"{path} is not a {CHECKPOINT_FORMAT} training checkpoint; choose another --out")
-    return state

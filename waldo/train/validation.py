@@ -57,14 +57,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from waldo.augment import AugmentConfig
 from waldo.config import PipelineConfig, WaldoConfig, preset
 from waldo.errors import ConfigError
 from waldo.hypotheses import token_probabilities
-from waldo.matching import TrainingSample, forward_train
 from waldo.prior import NO_PRIOR, RegistrationPrior
+from waldo.train.augment import AugmentConfig
 from waldo.train.data import DataConfig, TrainingWorld, make_batch
 from waldo.train.loss import LossConfig, correspondence_labels, matching_loss
+from waldo.train.samples import TrainingSample, forward_train
 
 __all__ = [
     "CORR_THRESHOLD", "METRICS", "METRICS_VERSION", "PRIOR_RECIPE_FIELDS", "ValidationSet", "build_validation_set",
