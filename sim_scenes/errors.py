@@ -10,6 +10,7 @@ __all__ = [
     "OcclusionRequestError",
     "BopFormatError",
     "RenderError",
+    "PickSceneError",
     "gl_context_error",
 ]
 
@@ -43,6 +44,10 @@ class BopFormatError(SimScenesError, ValueError):
 
 class RenderError(SimScenesError, ValueError):
     """A render request MuJoCo cannot honour: bad intrinsics (fx != fy), pose, or image size."""
+
+
+class PickSceneError(SimScenesError, ValueError):
+    """A pick scene that cannot be built: no objects, an unknown robot, or an unsupported collision part."""
 
 
 def gl_context_error(exc: BaseException) -> RenderError:

@@ -52,6 +52,7 @@ __all__ = [
     "CONTACT_FRICTION",
     "CONTACT_SOLREF",
     "CONTACT_CONDIM",
+    "GEOM_TYPES",
 ]
 
 log = logging.getLogger(__name__)
@@ -62,6 +63,15 @@ PHYSICS_TIMESTEP_S = 0.004  # resting contact only (drops of a few mm): larger s
 CONTACT_FRICTION = (0.9, 0.01, 0.001)
 CONTACT_SOLREF = (0.01, 1.0)  # time constant >= 2 timesteps (MuJoCo's stability rule)
 CONTACT_CONDIM = 4  # torsional friction: cans and bottles stop spinning
+#: The MuJoCo geom type of each primitive collision part kind (``CollisionPart.kind``; ``mesh``
+#: parts become mesh geoms): the scene generator and the pick scenes (``sim_scenes.pick_scene``).
+GEOM_TYPES = {
+    "box": mujoco.mjtGeom.mjGEOM_BOX,
+    "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
+    "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+    "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
+    "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+}
 _TIMESTEP_S = PHYSICS_TIMESTEP_S
 _FRICTION = CONTACT_FRICTION
 _SOLREF = CONTACT_SOLREF
@@ -300,19 +310,10 @@ def _add_collision_geoms(spec: mujoco.MjSpec, body: mujoco.MjsBody, asset: Objec
             geom.type = mujoco.mjtGeom.mjGEOM_MESH
             geom.meshname = mesh.name
         else:
-            geom.type = _GEOM_TYPES[part.kind]
+            geom.type = GEOM_TYPES[part.kind]
             geom.size = np.asarray(part.size_m, dtype=np.float64)
             geom.pos = np.asarray(part.pos_m, dtype=np.float64)
             geom.quat = np.asarray(part.quat_wxyz, dtype=np.float64)
-
-
-_GEOM_TYPES = {
-    "box": mujoco.mjtGeom.mjGEOM_BOX,
-    "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
-    "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
-    "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
-    "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
-}
 
 
 def _build_physics(objects: Mapping[str, tuple[ObjectAsset, np.ndarray]], table: TableLook) -> _Physics:

@@ -221,7 +221,7 @@ class DeclutterEnv(gym.Env):
             }
         )
         self._generator: Any = None
-        self._scene: Any = None  # tasks.grasping.pick.PickScene
+        self._scene: Any = None  # sim_scenes.pick_scene.PickScene
         self._names: list[str] = []  # object i of the physics <-> self._names[i]
         self._drawn: list[str] = []  # the objects drawn for the episode (some may find no room)
         self._present: list[int] = []  # indices still on the table
@@ -355,7 +355,7 @@ class DeclutterEnv(gym.Env):
 
     def _build(self, names: list[str], layout: str, rng: np.random.Generator) -> None:
         from sim_scenes.conventions import look_at_T_world_cam
-        from tasks.grasping.pick import PlacedObject, build_pick_scene
+        from sim_scenes.pick_scene import PlacedObject, build_pick_scene
 
         assets = [self.library.get(n) for n in names]
         poses = layout_poses(assets, layout, rng)
@@ -413,7 +413,7 @@ class DeclutterEnv(gym.Env):
         """Park the robot with the pads open, let the objects come to rest, take away those that left the scene."""
         import mujoco
 
-        from tasks.grasping.pick import park_robot
+        from sim_scenes.pick_scene import park_robot
 
         scene = self._scene
         model, data = scene.model, scene.data

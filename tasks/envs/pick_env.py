@@ -122,7 +122,7 @@ class OccludedPickEnv(OccludedSceneEnv):
 
     def _initialize_episode(self, rng: np.random.Generator, options: Mapping[str, Any]) -> None:
         """Rebuild the frame's scene as physics (library collision parts at the GT poses) plus the gripper."""
-        from tasks.grasping.pick import PlacedObject, build_pick_scene
+        from sim_scenes.pick_scene import PlacedObject, build_pick_scene
 
         frame = self.frame
         T_world_cam_m = np.asarray(frame.T_world_cam, dtype=np.float64).copy()

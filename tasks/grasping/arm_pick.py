@@ -29,13 +29,13 @@ import mujoco
 import numpy as np
 
 from sim_scenes.arm import IK_ANGLE_TOL_DEG, IK_POSITION_TOL_MM, IkResult, Ur5e
+from sim_scenes.pick_scene import geom_name
 from tasks.grasping.pick import (
+    PickAttempt,
     PickParams,
     PickResult,
-    _Attempt,
-    _checked_grasp,
-    _geom_name,
-    _smoothstep,
+    checked_grasp,
+    smoothstep,
     wrist_from_grasp,
 )
 
@@ -101,7 +101,7 @@ def plan_arm_grasp(
     predecessor only. ``data`` is not changed.
     """
     params = params or PickParams()
-    T, opening_mm = _checked_grasp(T_world_grasp_m, opening_mm)
+    T, opening_mm = checked_grasp(T_world_grasp_m, opening_mm)
     T_wrist = wrist_from_grasp(arm.hand, T, opening_mm)
     T_pre = T_wrist.copy()
     T_pre[:3, 3] -= T[:3, 2] * params.pregrasp_standoff_m
@@ -148,7 +148,7 @@ def _along(start: np.ndarray, waypoints: np.ndarray) -> Callable[[float], np.nda
     points = np.vstack([start[None], waypoints])
 
     def at(s: float) -> np.ndarray:
-        u = _smoothstep(s) * (len(points) - 1)
+        u = smoothstep(s) * (len(points) - 1)
         k = min(int(u), len(points) - 2)
         return points[k] + (u - k) * (points[k + 1] - points[k])
 
@@ -189,8 +189,8 @@ def execute_arm_grasp(
     The arm starts at home, at rest, pads at ``opening_mm``. ``data`` is advanced in place.
     """
     params = params or PickParams()
-    T, opening_mm = _checked_grasp(T_world_grasp_m, opening_mm)
-    attempt = _Attempt(model, data, arm.hand, target_body, support_geoms, params, on_step, on_step_every,
+    T, opening_mm = checked_grasp(T_world_grasp_m, opening_mm)
+    attempt = PickAttempt(model, data, arm.hand, target_body, support_geoms, params, on_step, on_step_every,
                        robot_geoms=arm.geoms)
     arm.teleport(data, arm.home_q, opening_mm)
     attempt.start()
@@ -219,13 +219,13 @@ def execute_arm_grasp(
             if not hits:
                 return ""
             return f"arm_collision: the {'arm' if geoms is arm.link_geoms else 'robot'} touched " \
-                   f"{', '.join(sorted(_geom_name(model, g) for g in hits))} {where}"
+                   f"{', '.join(sorted(geom_name(model, g) for g in hits))} {where}"
         return stop
 
     drive = _Tracking(arm, float(model.opt.timestep))
     home = arm.home_q
     transit_s = max(_MIN_TRANSIT_S, float(np.abs(plan.q_pre - home).max()) / TRANSIT_SPEED_RAD_S)
-    attempt.phase("transit", transit_s, lambda s: home + _smoothstep(s) * (plan.q_pre - home), drive,
+    attempt.phase("transit", transit_s, lambda s: home + smoothstep(s) * (plan.q_pre - home), drive,
                   stop=touching(arm.geoms, "on its way to the pre-grasp"))
     attempt.phase("approach", params.approach_s, _along(plan.q_pre, plan.approach), drive,
                   stop=touching(arm.link_geoms, "during the approach"))

@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import os
 import time
 from collections.abc import Iterable, Mapping
@@ -92,7 +91,7 @@ class DeclutterConfig:
         if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 1):
             raise TasksError(f"max_steps={self.max_steps!r}: expected a whole number >= 1 (or leave it out: 2 x objects)")
         object.__setattr__(self, "objects", tuple(self.objects))
-        from tasks.grasping.pick import ROBOTS
+        from sim_scenes.pick_scene import ROBOTS
 
         if self.robot not in ROBOTS:
             raise TasksError(f"--robot {self.robot!r}: choose one of {list(ROBOTS)}")
@@ -228,6 +227,8 @@ def _bootstrap_ratio(num: np.ndarray, den: np.ndarray, seed: int = 0) -> list[fl
 
 def summarize_declutter(records: Iterable[Mapping[str, Any]], config: DeclutterConfig) -> dict[str, Any]:
     """The metrics of the records (see the module docstring)."""
+    from tasks.scoring.recall import visibility_decile
+
     recs = sorted(records, key=lambda r: r["episode"])
     successes = np.array([r["removed"] for r in recs], dtype=np.float64)
     attempts = np.array([r["attempts"] for r in recs], dtype=np.float64)
@@ -236,7 +237,7 @@ def summarize_declutter(records: Iterable[Mapping[str, Any]], config: DeclutterC
     per_decile: list[dict[str, Any] | None] = []
     for d in range(N_DECILES):
         sel = [s for s in steps if s.get("aimed_visib_fract") is not None
-               and min(int(math.floor(float(s["aimed_visib_fract"]) * N_DECILES)), N_DECILES - 1) == d]
+               and visibility_decile(s["aimed_visib_fract"]) == d]
         per_decile.append(None if not sel else {"count": len(sel), "success_rate": float(np.mean([s["success"] for s in sel]))})
     step_s = [float(s["step_s"]) for s in steps]
     plan_s = [float(s["plan"]["plan_s"]) for r in recs for s in r["steps"]]

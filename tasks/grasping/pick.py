@@ -1,4 +1,7 @@
-"""Execute one grasp with the free-floating 2F-85 in a MuJoCo scene and judge it.
+"""Execute one grasp with the free-floating 2F-85 in a pick scene and judge it.
+
+The scene (table, objects, robot) is built by ``sim_scenes.pick_scene.build_pick_scene``; this
+module steps the attempt and decides its outcome.
 
 The sequence (bounded simulated time, ~3 s with the defaults):
 
@@ -23,37 +26,32 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import mujoco
 import numpy as np
 
-from sim_scenes.gripper import MAX_OPENING_MM, Gripper, Hand, add_gripper
-from sim_scenes.scene import CONTACT_CONDIM, CONTACT_FRICTION, CONTACT_SOLREF
+from sim_scenes.gripper import MAX_OPENING_MM, Gripper, Hand
+from sim_scenes.pick_scene import ROBOTS, PickScene, body_names, geom_name
 from tasks.errors import ActionError, EnvOptionError, TasksError
 
 __all__ = [
+    "PickAttempt",
     "PickParams",
     "PickResult",
-    "PickScene",
-    "PlacedObject",
-    "ROBOTS",
-    "build_pick_scene",
     "check_robot",
+    "checked_grasp",
     "execute_grasp",
     "execute_in_scene",
     "grasp_reachable",
-    "park_robot",
+    "smoothstep",
     "wrist_from_grasp",
 ]
 
-#: What executes the grasps: the free-floating 2F-85, or the 2F-85 on a UR5e beside the table
-#: (``sim_scenes.arm``, ``tasks.grasping.arm_pick``).
-ROBOTS = ("floating", "ur5e")
-
 
 def check_robot(where: str, robot: object) -> str:
-    """``robot`` if it names one of ``ROBOTS``, else ``EnvOptionError`` naming the choices."""
+    """``robot`` if it names one of ``sim_scenes.pick_scene.ROBOTS`` (what executes the grasps: the
+    free-floating 2F-85, or the 2F-85 on a UR5e beside the table, ``tasks.grasping.arm_pick``), else
+    ``EnvOptionError`` naming the choices."""
     if robot not in ROBOTS:
         raise EnvOptionError(f"{where} robot={robot!r}: expected one of {list(ROBOTS)}")
     return str(robot)
@@ -109,192 +107,6 @@ class PickResult:
     held_body: int = -1
 
 
-# The scene generator's contact parameters, so objects rest here as they did there.
-_FRICTION = CONTACT_FRICTION
-_SOLREF = CONTACT_SOLREF
-_CONDIM = CONTACT_CONDIM
-
-_GEOM_TYPES = {
-    "box": mujoco.mjtGeom.mjGEOM_BOX,
-    "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
-    "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
-    "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
-    "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
-}
-
-
-@dataclass(frozen=True)
-class PlacedObject:
-    """One object of a pick scene: its library asset and pose in the world (4x4, metres)."""
-
-    asset: Any  # sim_scenes.objects.ObjectAsset (collision_parts, mass_kg, render_mesh, name)
-    T_world_obj_m: np.ndarray
-
-
-@dataclass(frozen=True)
-class PickScene:
-    """A compiled physics scene with the gripper: table, objects, and the free-floating 2F-85 or a
-    UR5e carrying it.
-
-    ``object_bodies[i]`` is the body id of ``objects[i]``; ``support_geoms`` are the table's.
-    ``gripper``: the floating ``Gripper``, or with the arm its ``Hand`` (fingers and contacts);
-    ``arm``: the ``sim_scenes.arm.Ur5e`` (None for the floating gripper).
-    The ``MjData`` is advanced in place by ``execute_in_scene``.
-    """
-
-    model: mujoco.MjModel
-    data: mujoco.MjData
-    gripper: Gripper | Hand
-    object_bodies: tuple[int, ...]
-    support_geoms: tuple[int, ...]
-    table_top_z_m: float
-    arm: Any = None  # sim_scenes.arm.Ur5e
-
-    @property
-    def robot(self) -> str:
-        """``floating`` or ``ur5e``."""
-        return "floating" if self.arm is None else "ur5e"
-
-
-def _quat_wxyz(R: np.ndarray) -> list[float]:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
-    return q.tolist()
-
-
-def build_pick_scene(
-    objects: Sequence[PlacedObject],
-    table_size_xy_m: tuple[float, float] = (1.2, 0.8),
-    table_top_z_m: float = 0.75,
-    table_thickness_m: float = 0.04,
-    timestep_s: float = 0.002,
-    settle_s: float = 0.2,
-    T_world_cam_m: np.ndarray | None = None,
-    camera_fovy_deg: float = 45.0,
-    robot: str = "floating",
-) -> PickScene:
-    """Build the physical scene of a rendered frame, add the gripper, and let it settle.
-
-    Each object becomes a free body at its pose with the library's convex collision parts
-    (the same geometry the scene generator settled), its mass spread over the parts by volume
-    and its base colour on every part (so ``render_mode`` images show it). The gripper is
-    parked 1 m above the table centre. ``settle_s`` of simulation absorbs the tiny differences
-    to the generator's own physics before any grasp. ``T_world_cam_m`` (OpenCV camera pose,
-    metres) adds a camera ``obs_camera`` with that pose and vertical field of view, for
-    ``render_mode`` images from the observation's viewpoint. ``robot``: ``floating`` or ``ur5e``
-    (the arm on its base beside the table's -y side, ``sim_scenes.arm.ur5e_base_pose``, at home).
-    """
-    robot = check_robot("build_pick_scene", robot)
-    if not objects:
-        raise TasksError("build_pick_scene needs at least one object")
-    spec = mujoco.MjSpec()
-    spec.option.timestep = timestep_s
-    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    spec.visual.quality.shadowsize = 1024
-    spec.visual.quality.offsamples = 0
-    spec.visual.global_.offwidth = 1920
-    spec.visual.global_.offheight = 1440
-    light = spec.worldbody.add_light(pos=[0.0, 0.0, table_top_z_m + 2.0], dir=[0.0, 0.0, -1.0])
-    light.castshadow = False
-    spec.worldbody.add_geom(
-        name="table",
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        size=[0.5 * table_size_xy_m[0], 0.5 * table_size_xy_m[1], 0.5 * table_thickness_m],
-        pos=[0.0, 0.0, table_top_z_m - 0.5 * table_thickness_m],
-        rgba=[0.75, 0.6, 0.45, 1.0],
-        friction=list(_FRICTION),
-        solref=list(_SOLREF),
-        condim=_CONDIM,
-    )
-    if T_world_cam_m is not None:
-        from sim_scenes.conventions import T_world_cam_to_mujoco_cam
-
-        pos, R_gl = T_world_cam_to_mujoco_cam(np.asarray(T_world_cam_m, dtype=np.float64))
-        spec.worldbody.add_camera(
-            name="obs_camera", pos=pos.tolist(), quat=_quat_wxyz(R_gl), fovy=camera_fovy_deg
-        )
-    names = []
-    for k, placed in enumerate(objects):
-        asset = placed.asset
-        T = np.asarray(placed.T_world_obj_m, dtype=np.float64)
-        name = f"obj{k}_{asset.name}"
-        names.append(name)
-        body = spec.worldbody.add_body(name=name, pos=T[:3, 3].tolist(), quat=_quat_wxyz(T[:3, :3]))
-        body.add_freejoint()
-        parts = asset.collision_parts
-        volumes = np.array([max(p.volume_m3(), 1e-9) for p in parts])
-        masses = asset.mass_kg * volumes / volumes.sum()
-        rgba = list(np.asarray(asset.render_mesh.rgba, dtype=np.float64)[:4])
-        for i, part in enumerate(parts):
-            geom_name = f"{name}/part{i}"
-            if part.kind == "mesh":
-                spec.add_mesh(name=f"{geom_name}/mesh", uservert=np.asarray(part.vertices_m).ravel().tolist())
-                body.add_geom(
-                    name=geom_name,
-                    type=mujoco.mjtGeom.mjGEOM_MESH,
-                    meshname=f"{geom_name}/mesh",
-                    mass=float(masses[i]),
-                    rgba=rgba,
-                    friction=list(_FRICTION),
-                    solref=list(_SOLREF),
-                    condim=_CONDIM,
-                )
-            elif part.kind in _GEOM_TYPES:
-                body.add_geom(
-                    name=geom_name,
-                    type=_GEOM_TYPES[part.kind],
-                    size=np.asarray(part.size_m, dtype=np.float64).tolist(),
-                    pos=np.asarray(part.pos_m, dtype=np.float64).tolist(),
-                    quat=np.asarray(part.quat_wxyz, dtype=np.float64).tolist(),
-                    mass=float(masses[i]),
-                    rgba=rgba,
-                    friction=list(_FRICTION),
-                    solref=list(_SOLREF),
-                    condim=_CONDIM,
-                )
-            else:
-                raise TasksError(f"object {asset.name}: collision part kind {part.kind!r} is not supported")
-    arm = None
-    if robot == "floating":
-        add_gripper(spec, park_pos_m=(0.0, 0.0, table_top_z_m + 1.0))
-    else:
-        from sim_scenes.arm import add_ur5e, ur5e_base_pose
-
-        add_ur5e(spec, ur5e_base_pose(table_size_xy_m, table_top_z_m))
-    model = spec.compile()
-    data = mujoco.MjData(model)
-    if robot == "floating":
-        gripper: Gripper | Hand = Gripper(model)
-    else:
-        from sim_scenes.arm import Ur5e
-
-        arm = Ur5e(model)
-        gripper = arm.hand
-    scene = PickScene(
-        model=model,
-        data=data,
-        gripper=gripper,
-        object_bodies=tuple(model.body(n).id for n in names),
-        support_geoms=(model.geom("table").id,),
-        table_top_z_m=float(table_top_z_m),
-        arm=arm,
-    )
-    park_robot(scene)
-    for _ in range(int(round(settle_s / timestep_s))):
-        mujoco.mj_step(model, data)
-    return scene
-
-
-def park_robot(scene: PickScene) -> None:
-    """Put the robot out of the way, at rest, pads open: the floating gripper 1 m above the
-    table, the arm at home."""
-    if scene.arm is None:
-        gripper = scene.gripper
-        gripper.teleport(scene.data, gripper.T_from_joints(np.zeros(6)), 85.0)  # type: ignore[union-attr]
-    else:
-        scene.arm.teleport(scene.data, scene.arm.home_q, 85.0)
-
-
 def execute_in_scene(
     scene: PickScene,
     T_world_grasp_m: np.ndarray,
@@ -332,24 +144,10 @@ def wrist_from_grasp(gripper: Hand, T_world_grasp_m: np.ndarray, opening_mm: flo
     return T
 
 
-def _smoothstep(s: float) -> float:
+def smoothstep(s: float) -> float:
     """Minimum-jerk profile 0 -> 1 (zero velocity and acceleration at both ends)."""
     s = min(max(s, 0.0), 1.0)
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
-
-
-def _body_names(model: mujoco.MjModel, geoms: Iterable[int]) -> set[str]:
-    """Names of the bodies the geoms belong to (world geoms are reported by geom name)."""
-    out = set()
-    for g in geoms:
-        b = int(model.geom_bodyid[g])
-        out.add(model.body(b).name if b != 0 else _geom_name(model, g))
-    return out
-
-
-def _geom_name(model: mujoco.MjModel, g: int) -> str:
-    name = model.geom(g).name
-    return name if name else f"{model.body(model.geom_bodyid[g]).name}#geom{g}"
 
 
 def execute_grasp(
@@ -375,8 +173,8 @@ def execute_grasp(
     record video frames). ``data`` is advanced in place.
     """
     params = params or PickParams()
-    T, opening_mm = _checked_grasp(T_world_grasp_m, opening_mm)
-    attempt = _Attempt(model, data, gripper, target_body, support_geoms, params, on_step, on_step_every)
+    T, opening_mm = checked_grasp(T_world_grasp_m, opening_mm)
+    attempt = PickAttempt(model, data, gripper, target_body, support_geoms, params, on_step, on_step_every)
 
     T_wrist = wrist_from_grasp(gripper, T, opening_mm)
     T_pre = T_wrist.copy()
@@ -394,16 +192,16 @@ def execute_grasp(
     q_lift[2] += params.lift_m
 
     drive = gripper.set_wrist_joint_targets
-    attempt.phase("approach", params.approach_s, lambda s: q_pre + _smoothstep(s) * (q_grasp - q_pre), drive)
+    attempt.phase("approach", params.approach_s, lambda s: q_pre + smoothstep(s) * (q_grasp - q_pre), drive)
     attempt.phase("settle", 0.1, lambda s: None, drive)
     gripper.close(data)
     attempt.phase("close", params.close_s, lambda s: None, drive)
-    attempt.phase("lift", params.lift_s, lambda s: q_grasp + _smoothstep(s) * (q_lift - q_grasp), drive)
+    attempt.phase("lift", params.lift_s, lambda s: q_grasp + smoothstep(s) * (q_lift - q_grasp), drive)
     attempt.phase("hold", params.hold_s, lambda s: None, drive)
     return attempt.judge()
 
 
-def _checked_grasp(T_world_grasp_m: np.ndarray, opening_mm: float) -> tuple[np.ndarray, float]:
+def checked_grasp(T_world_grasp_m: np.ndarray, opening_mm: float) -> tuple[np.ndarray, float]:
     """The grasp pose as a finite (4, 4) float array (else ``ActionError``) and the opening clamped to the gripper's."""
     T = np.asarray(T_world_grasp_m, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -411,7 +209,7 @@ def _checked_grasp(T_world_grasp_m: np.ndarray, opening_mm: float) -> tuple[np.n
     return T, float(np.clip(opening_mm, 0.0, MAX_OPENING_MM))
 
 
-class _Attempt:
+class PickAttempt:
     """The bookkeeping of one pick, shared by the free-floating gripper and the arm: the physics
     stepped phase by phase, every geom the robot touched, the phases' end times, and the judgement."""
 
@@ -453,7 +251,7 @@ class _Attempt:
 
     def failure(self, reason: str, touched: set[int]) -> PickResult:
         """A failed attempt that ended before the grasp, having touched ``touched``."""
-        clutter_names = sorted(_body_names(self.model, touched - self.support - self.target_geoms))
+        clutter_names = sorted(body_names(self.model, touched - self.support - self.target_geoms))
         return PickResult(
             success=False,
             lift_height_m=0.0,
@@ -479,7 +277,7 @@ class _Attempt:
                 touched.add(other)
         if not touched:
             return None
-        names = tuple(sorted(_geom_name(self.model, g) for g in touched))
+        names = tuple(sorted(geom_name(self.model, g) for g in touched))
         return self.failure(f"pregrasp_collision: the pre-grasp pose intersects {', '.join(names)}", touched)
 
     def phase(
@@ -529,7 +327,7 @@ class _Attempt:
         }
         held = max(targets, key=lambda b: (judged[b][0] and judged[b][1], judged[b][2]))
         left, right, lift = judged[held]
-        clutter = tuple(sorted(_body_names(self.model, self.touched - self.support - self.geoms_of[held])))
+        clutter = tuple(sorted(body_names(self.model, self.touched - self.support - self.geoms_of[held])))
         if self.unstable:
             reason = "simulation_unstable: the physics diverged during the attempt"
         elif lift < params.success_lift_m:

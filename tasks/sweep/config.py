@@ -166,7 +166,7 @@ class SweepConfig:
             decile_band(d)
         if not self.deciles and not self.natural:
             raise TasksError("a sweep needs at least one decile (e.g. --deciles all, or --deciles natural)")
-        from tasks.grasping.pick import ROBOTS
+        from sim_scenes.pick_scene import ROBOTS
 
         if self.robot not in ROBOTS:
             raise TasksError(f"robot={self.robot!r}: choose one of {list(ROBOTS)}")

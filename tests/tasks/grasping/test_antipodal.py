@@ -72,7 +72,8 @@ def test_finds_a_grasp_across_a_box_from_above_that_clears_the_table(library):
 
 
 def test_the_grasp_executes_and_lifts_the_box(library):
-    from tasks.grasping.pick import PlacedObject, build_pick_scene, execute_grasp
+    from sim_scenes.pick_scene import PlacedObject, build_pick_scene
+    from tasks.grasping.pick import execute_grasp
 
     T_obj = _standing(0.0, 0.0, 0.045)
     frame = _view(library, {"block": T_obj})

@@ -4,9 +4,11 @@ import numpy as np
 import pytest
 import trimesh
 
+from sim_scenes.errors import PickSceneError
 from sim_scenes.objects import ObjectLibrary
+from sim_scenes.pick_scene import PlacedObject, build_pick_scene
 from tasks.errors import EnvOptionError, TasksError
-from tasks.grasping.pick import PlacedObject, build_pick_scene, execute_in_scene, grasp_reachable
+from tasks.grasping.pick import execute_in_scene, grasp_reachable
 
 TABLE_Z_M = 0.75
 TABLE_XY_M = (1.2, 0.9)
@@ -97,7 +99,7 @@ def test_the_robot_option_is_checked():
         SweepConfig(methods=("fpfh-icp",), robot="ur10")
     with pytest.raises(TasksError, match=r"ur10.*\['floating', 'ur5e'\]"):
         DeclutterConfig(robot="ur10")
-    with pytest.raises(TasksError, match="ur10"):
+    with pytest.raises(PickSceneError, match=r"robot='ur10'.*\['floating', 'ur5e'\]"):
         build_pick_scene([], robot="ur10")
     # the robot changes what records hold; the default keeps the settings earlier declutter runs saved
     assert SweepConfig(methods=("fpfh-icp",), robot="ur5e").outcome_fields()["robot"] == "ur5e"

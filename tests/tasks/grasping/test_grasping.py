@@ -9,6 +9,7 @@ import trimesh
 
 from sim_scenes.conventions import look_at_T_world_cam
 from sim_scenes.objects import ObjectLibrary
+from sim_scenes.pick_scene import PlacedObject, build_pick_scene
 from tasks.errors import ActionError
 from tasks.grasping.candidates import (
     GraspParams,
@@ -17,7 +18,7 @@ from tasks.grasping.candidates import (
     grasp_shape_mm,
     rank_grasps,
 )
-from tasks.grasping.pick import PickParams, PlacedObject, build_pick_scene, execute_grasp
+from tasks.grasping.pick import PickParams, execute_grasp
 
 TABLE_Z_M = 0.75
 T_WORLD_CAM_MM = look_at_T_world_cam(np.array([500.0, 150.0, 1250.0]), np.array([0.0, 0.0, 750.0]))
