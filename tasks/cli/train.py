@@ -5,8 +5,8 @@
                       [--augment waldo|sam6d|none] [--init-from CKPT] [--ship [--ship-name NAME]]
     waldo-bench train --diagnose WEIGHTS [WEIGHTS ...] [--seed S] [--validation-size N] [--out FILE]
 
-Thin: build the training world (the object library's ``split="train"`` objects plus
-procedurally generated shapes, MuJoCo table scenes with random clutter and an occlusion band
+Thin: build the training world (``tasks.training``: the object library's ``split="train"`` objects
+plus procedurally generated shapes, MuJoCo table scenes with random clutter and an occlusion band
 drawn evenly over the ten deciles), the configs, and hand over to ``waldo.train.loop.train``.
 ``--preset waldo`` trains with the occlusion-focused augmentations, ``sam6d`` without (see
 ``waldo/train/README.md``); ``--augment`` overrides the preset's augmentations (the waldo network
@@ -21,24 +21,20 @@ weights on the validation sets this command builds and writes them to
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import logging
 import re
 import shlex
 import shutil
-from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from tasks.training import build_validation_sets, default_cache_dir, make_sim_world
 
-__all__ = ["register", "SimTrainingWorld", "make_sim_world", "DECILE_BANDS", "VALIDATION_SPLITS"]
+__all__ = ["register"]
 
 log = logging.getLogger(__name__)
 
-#: Occlusion bands of the training scenes: frame i asks for band i % 10, so every decile is equally common.
-DECILE_BANDS: tuple[tuple[float, float], ...] = tuple((i / 10, (i + 1) / 10) for i in range(10))
 _MAX_SHIPPED_MB = 50.0
 
 
@@ -140,190 +136,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_run)
 
 
-# ----------------------------------------------------------------------------- the world
-
-
-class SimTrainingWorld:
-    """``waldo.train.data.TrainingWorld`` over MuJoCo table scenes of training objects only.
-
-    Objects: the default library's ``split="train"`` objects plus ``n_procedural`` procedural
-    shapes (``sim_scenes.procedural``); validation- and test-split objects are not in this world's
-    library, so they can appear neither as targets nor as clutter or occluders. ``split="val"``
-    (or ``"test"``) builds an evaluation-only world of that split's objects alone, no procedural
-    shapes: the ``unseen`` learning diagnostics are drawn from the val one. Frame ``i`` asks for the
-    occlusion band ``DECILE_BANDS[i % 10]`` around a target drawn from all objects, with a
-    seed derived from (seed, i); an unmet band falls back to an unconstrained scene.
-    Templates are prepared once per object and cached on disk (``waldo.templates``); at most
-    ``model_cache`` prepared models (~6 MB each) are kept in memory, and each asset's
-    full-resolution mesh is released once its model is prepared (HOPE textures are ~200 MB).
-    """
-
-    def __init__(
-        self,
-        seed: int,
-        cache_dir: str | Path,
-        n_procedural: int = 40,
-        width: int = 640,
-        height: int = 480,
-        objects: tuple[str, ...] | None = None,
-        model_cache: int = 128,
-        split: str = "train",
-    ) -> None:
-        from sim_scenes.mesh_render import MeshRenderer
-        from sim_scenes.objects import SPLITS, ObjectLibrary
-        from sim_scenes.procedural import register_procedural
-        from sim_scenes.scene import SceneConfig, SceneGenerator
-
-        self.seed = int(seed)
-        self.cache_dir = Path(cache_dir)
-        # with the validation objects, so asking to train on one is refused by name; its train split
-        # (and so the training world) is the default library's
-        default = ObjectLibrary.default(validation=True)
-        if split not in SPLITS:
-            raise ValueError(f"split={split!r}; expected one of {SPLITS}")
-        if split != "train":  # an evaluation-only world (learning diagnostics): never trained on
-            objects = None
-            n_procedural = 0
-        if objects:
-            train_assets = [default.get(name) for name in objects]
-            refused = [f"{a.name} ({a.split})" for a in train_assets if a.split != "train"]
-            if refused:
-                from sim_scenes.errors import SimScenesError
-
-                raise SimScenesError(
-                    f"{', '.join(refused)} belong to the validation split (val: selection and tuning) or the "
-                    f"unseen-object test split and must not be trained on; pick from {default.names(split='train')}"
-                )
-        else:
-            train_assets = [default.get(i) for i in default.ids(split=split)]
-        self.library = ObjectLibrary(train_assets, cache_dir=default.cache_dir)
-        # Procedural shapes depend only on their own seed, so every process builds the same set.
-        pairs = register_procedural(self.library, n_procedural, seed=1234, out_dir=self.cache_dir / "procedural")
-        self._procedural_symmetries = {a.obj_id: (s.symmetries_discrete, s.symmetries_continuous) for a, s in pairs}
-        self.object_ids = self.library.ids()
-        leaked = [a.name for a in self.library if a.split != split]
-        if leaked:  # defensive: the evaluation set must never be trained on
-            from sim_scenes.errors import SimScenesError
-
-            raise SimScenesError(f"objects {leaked} from another split ended up in the split={split!r} world")
-        self._generator = SceneGenerator(self.library)
-        self._base = SceneConfig(width=width, height=height, target_split=split)
-        self._renderer = MeshRenderer(max_cached_meshes=4)
-        self._models: OrderedDict[int, Any] = OrderedDict()
-        self._model_cache = model_cache
-
-    # -- TrainingWorld ------------------------------------------------------------------------
-    def frame(self, index: int) -> Any:
-        from sim_scenes.errors import OcclusionRequestError
-
-        rng = np.random.default_rng([self.seed, 11, index])
-        target = self.library.get(int(rng.choice(self.object_ids)))
-        band = DECILE_BANDS[index % len(DECILE_BANDS)]
-        scene_seed = int(rng.integers(0, 2**31 - 1))
-        # Random clutter, independent of the occlusion band; small object sets get fewer of both.
-        others = len(self.object_ids) - 1
-        occluders = min(self._base.occluders, others)
-        distractors = min(int(rng.integers(0, 7)), others - occluders)
-        config = dataclasses.replace(
-            self._base, targets=(target.name,), visibility=band, seed=scene_seed, distractors=distractors, occluders=occluders
-        )
-        try:
-            return self._generator.generate(config)
-        except OcclusionRequestError:
-            log.debug("frame %d: band %s not met for %s; using an unconstrained scene", index, band, target.name)
-            return self._generator.generate(dataclasses.replace(config, visibility=None))
-
-    def object_model(self, obj_id: int) -> Any:
-        from waldo.templates import prepare_object_model
-
-        if obj_id in self._models:
-            self._models.move_to_end(obj_id)
-            return self._models[obj_id]
-        asset = self.library.get(obj_id)
-        loaded_here = "mesh_mm" not in vars(asset)
-        model = prepare_object_model(
-            asset.mesh_mm, obj_id, self._renderer, diameter_mm=asset.model_info.diameter_mm, name=asset.name,
-            cache_dir=self.cache_dir / "templates",
-        )
-        if loaded_here:  # the full-resolution mesh and texture (~200 MB for HOPE) are not needed again
-            vars(asset).pop("mesh_mm", None)  # resets the cached_property (the dataclass is frozen)
-        self._models[obj_id] = model
-        while len(self._models) > self._model_cache:
-            self._models.popitem(last=False)
-        return model
-
-    def symmetries(self, obj_id: int) -> tuple[np.ndarray, tuple[tuple[np.ndarray, np.ndarray], ...]]:
-        if obj_id in self._procedural_symmetries:
-            return self._procedural_symmetries[obj_id]
-        info = self.library.get(obj_id).model_info
-        return info.symmetries_discrete, tuple(info.symmetries_continuous)
-
-    # -- set-up ---------------------------------------------------------------------------------
-    def prepare_all(self, progress: bool = True) -> None:
-        """Render and cache every object's templates once (workers then only read the cache)."""
-        from tqdm import tqdm
-
-        for obj_id in tqdm(self.object_ids, desc="templates", unit="object", disable=not progress):
-            self.object_model(obj_id)
-        self._models.clear()
-
-    def describe(self) -> dict[str, Any]:
-        """The object split and recipe, for the run record, with the object split of each learning
-        diagnostics set (``validation_sets``; records without it measured ``unseen`` on the test split)."""
-        from sim_scenes.objects import ObjectLibrary
-
-        names = [a.name for a in self.library]
-        library = ObjectLibrary.default(validation=True)
-        return {
-            "objects_train": [n for n in names if not n.startswith("proc_")],
-            "procedural_shapes": len(self._procedural_symmetries),
-            "occlusion_bands": [list(b) for b in DECILE_BANDS],
-            "image_size": [self._base.width, self._base.height],
-            "validation_sets": {
-                name: {"split": split, "world_seed": VALIDATION_SEEDS[name]}
-                | ({} if split == "train" else {"objects": library.names(split=split)})
-                for name, split in VALIDATION_SPLITS.items()
-            },
-        }
-
-
-def make_sim_world(
-    seed: int, cache_dir: str, n_procedural: int, width: int, height: int, objects: tuple[str, ...] | None = None,
-    split: str = "train",
-) -> SimTrainingWorld:
-    """Module-level factory so worker processes can build their own world (renderers do not pickle)."""
-    return SimTrainingWorld(seed, cache_dir, n_procedural, width, height, objects, split=split)
-
-
-#: World seeds of the two fixed validation sets (never a training seed's scenes).
-VALIDATION_SEEDS: dict[str, int] = {"seen": 900_001, "unseen": 900_002}
-#: The object split of each: ``unseen`` is the validation split (it was the test split before
-#: issue 30; the weights records say which in ``data_recipe.validation_sets``).
-VALIDATION_SPLITS: dict[str, str] = {"seen": "train", "unseen": "val"}
-
-
-def build_validation_sets(
-    size: int, cache_dir: str, n_procedural: int, width: int, height: int, objects: tuple[str, ...] | None,
-    data_cfg: Any, waldo_cfg: Any, progress: bool = False,
-) -> list[Any]:
-    """The two fixed validation sets of issue 12: ``seen`` (the training objects, in scenes no
-    training step draws) and ``unseen`` (the validation split's objects; ``VALIDATION_SPLITS``).
-    Pure functions of their seeds, so every run and every resume evaluates the same samples."""
-    from waldo.train.validation import build_validation_set
-
-    sets = []
-    for name, split in VALIDATION_SPLITS.items():
-        world = make_sim_world(VALIDATION_SEEDS[name], cache_dir, n_procedural, width, height, objects, split=split)
-        sets.append(build_validation_set(world, name, size, VALIDATION_SEEDS[name], waldo_cfg, data_cfg, progress=progress))
-    return sets
-
-
-def _default_cache_dir() -> Path:
-    from sim_scenes.objects import default_cache_dir
-
-    return default_cache_dir() / "train"
-
-
 # ----------------------------------------------------------------------------- the command
 
 
@@ -373,7 +185,7 @@ def _run(args: argparse.Namespace) -> int:
         augment=AugmentConfig.preset(args.augment or args.preset),
         loss=LossConfig(match_weight=args.match_loss),
     )
-    cache = args.cache_dir or _default_cache_dir()
+    cache = args.cache_dir or default_cache_dir()
     objects = tuple(n.strip() for n in args.objects.split(",") if n.strip()) if args.objects else None
     world_args = (args.seed, str(cache), args.procedural, args.width, args.height, objects)
     world = make_sim_world(*world_args)

@@ -1,11 +1,11 @@
 """``waldo-bench train --diagnose WEIGHTS [WEIGHTS ...]``: the learning diagnostics of trained
 weights, recomputed without training (``waldo.train.validation``, metrics version 4).
 
-Each network is evaluated on the validation sets the train command builds (``build_validation_sets``:
-the same worlds, seeds and ``--validation-size``), drawn with its run's data settings (the record's
-``train_config.data``: template pairs), its own config and the presets' prior recipe
-(``diagnostics_config``), so the figures are the ones a training run of these weights would record
-at its last step. Networks whose samples would be the same (``sample_settings``) share one build
+Each network is evaluated on the validation sets the train command builds
+(``tasks.training.build_validation_sets``: the same worlds, seeds and ``--validation-size``), drawn
+with its run's data settings (the record's ``train_config.data``: template pairs), its own config
+and the presets' prior recipe (``diagnostics_config``), so the figures are the ones a training run
+of these weights would record at its last step. Networks whose samples would be the same (``sample_settings``) share one build
 of the sets, the slow part (~4 s a sample on a loaded 2-core CPU).
 
 The figures go to ``<weights>.diagnostics.json`` beside each weights file (``waldo/weights/waldo.pt``
@@ -59,7 +59,7 @@ def diagnose(args: argparse.Namespace, data_fallback: Any) -> int:
     import torch
 
     from atomic_files import atomic_open
-    from tasks.cli.train import _default_cache_dir, build_validation_sets
+    from tasks.training import build_validation_sets, default_cache_dir
     from waldo.checkpoint import load_checkpoint
     from waldo.config import PRESETS
     from waldo.errors import ConfigError
@@ -83,7 +83,7 @@ def diagnose(args: argparse.Namespace, data_fallback: Any) -> int:
         raise ConfigError(f"--validation-size {args.validation_size}: --diagnose needs at least 1 sample per set")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    cache = args.cache_dir or _default_cache_dir()
+    cache = args.cache_dir or default_cache_dir()
     objects = tuple(n.strip() for n in args.objects.split(",") if n.strip()) if args.objects else None
     world_args = (str(cache), args.procedural, args.width, args.height, objects)
     progress = not args.no_progress

@@ -45,7 +45,7 @@ def test_train_command_refuses_zero_steps(tmp_path, capsys):
 
 
 def test_interrupted_train_says_to_resume_with_the_flag(tmp_path, capsys, monkeypatch):
-    import tasks.commands.train as train_command
+    import tasks.cli.train as train_command
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
@@ -56,7 +56,7 @@ def test_interrupted_train_says_to_resume_with_the_flag(tmp_path, capsys, monkey
 
 
 def test_ship_copies_weights_and_record_and_enforces_the_size_limit(tmp_path):
-    from tasks.commands.train import _ship
+    from tasks.cli.train import _ship
     from waldo.errors import WeightsError
 
     src = tmp_path / "final.pt"

@@ -1,10 +1,10 @@
-"""The object splits where training and its learning diagnostics meet them (tasks/cli/train.py)."""
+"""The training world (tasks.training): the object splits where training and its learning diagnostics meet them."""
 
 import pytest
 
 from sim_scenes.errors import SimScenesError
 from sim_scenes.objects import TEST_OBJECTS, VALIDATION_OBJECTS, ObjectLibrary
-from tasks.cli.train import VALIDATION_SEEDS, VALIDATION_SPLITS, SimTrainingWorld, make_sim_world
+from tasks.training import VALIDATION_SEEDS, VALIDATION_SPLITS, SimTrainingWorld, make_sim_world
 
 
 def test_training_refuses_validation_and_test_objects(tmp_path):
