@@ -58,6 +58,8 @@ ARM_PREFIX = "ur5e/"
 UR5E_JOINTS = (
     "shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint",
 )
+#: The six joints as the composed model names them.
+ARM_JOINTS = tuple(ARM_PREFIX + j for j in UR5E_JOINTS)
 #: The flange site (Menagerie name) the 2F-85 is mounted at, prefixed.
 FLANGE_SITE = ARM_PREFIX + "attachment_site"
 #: The Menagerie's home keyframe (rad): upper arm up, forearm level, gripper pointing down.
@@ -185,7 +187,7 @@ def solve_ik(
     target_T_world: np.ndarray,
     *,
     site: str = FLANGE_SITE,
-    joints: Sequence[str] = tuple(ARM_PREFIX + j for j in UR5E_JOINTS),
+    joints: Sequence[str] = ARM_JOINTS,
     q_init: np.ndarray | None = None,
     restarts: int = IK_RESTARTS,
     seed: int = 0,

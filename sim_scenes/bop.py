@@ -1003,8 +1003,8 @@ class BopDataset:
                     px_count_valid=counts["px_count_valid"],
                     px_count_visib=counts["px_count_visib"],
                     visib_fract=visib,
-                    bbox_obj=bbox_obj,  # type: ignore[arg-type]
-                    bbox_visib=bbox_visib,  # type: ignore[arg-type]
+                    bbox_obj=bbox_obj,
+                    bbox_visib=bbox_visib,
                     name=names.get(obj_id, ""),
                 )
             )

@@ -366,6 +366,7 @@ class MeshRenderer:
                 from mujoco.rendering.classic.gl_context import GLContext
 
                 self._gl_context = GLContext(64, 64)  # rendering goes to each model's offscreen FBO
+            assert self._gl_context is not None
             self._gl_context.make_current()
         except Exception as exc:  # e.g. an inherited MUJOCO_GL=glfw without a display
             self._gl_context = None

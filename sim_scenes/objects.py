@@ -88,7 +88,7 @@ import zipfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -114,6 +114,7 @@ __all__ = [
     "default_cache_dir",
     "detect_symmetries",
     "mesh_diameter_mm",
+    "parse_mesh_arg",
 ]
 
 log = logging.getLogger(__name__)
@@ -596,7 +597,8 @@ class ObjectAsset:
             hulls = [_hull_vertices(vertices_m)]
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
-            save_npz_atomic(path, **{f"part_{i}": h for i, h in enumerate(hulls)})
+            hull_arrays: dict[str, Any] = {f"part_{i}": h for i, h in enumerate(hulls)}
+            save_npz_atomic(path, **hull_arrays)
         return hulls
 
     @functools.cached_property
@@ -675,21 +677,21 @@ class ObjectLibrary:
                     cache_dir=library.cache_dir,
                 )
             )
-        for spec, source in packages:
+        for pkg, source in packages:
             library._register(
                 ObjectAsset(
-                    obj_id=spec.obj_id,
-                    name=spec.name,
+                    obj_id=pkg.obj_id,
+                    name=pkg.name,
                     source=source,
-                    split=_split_of(spec.name),
+                    split=_split_of(pkg.name),
                     textured=True,
-                    _load=functools.partial(_load_package_object, assets_dir / spec.folder),
+                    _load=functools.partial(_load_package_object, assets_dir / pkg.folder),
                     # HOPE packages are convex (cans, boxes, bottles): their mesh hull is exact and
                     # the package's boxes let bottles sink up to 5 mm; GSO bowls, plates, baskets
                     # and pans (and LIBERO's mug) are concave and keep the package's parts
                     collision_method="hull" if source == "hope" else "parts",
-                    density_kg_m3=spec.density_kg_m3,
-                    declared_continuous_z=spec.continuous_z_symmetry,
+                    density_kg_m3=pkg.density_kg_m3,
+                    declared_continuous_z=pkg.continuous_z_symmetry,
                     cache_dir=library.cache_dir,
                 )
             )
@@ -780,7 +782,7 @@ class ObjectLibrary:
             raise MeshError(f"{p}: symmetries={symmetries!r}; pass 'auto' or 'none'")
         if not density_kg_m3 > 0:
             raise MeshError(f"{p}: density_kg_m3={density_kg_m3!r}; pass a positive density in kg/m^3")
-        raw = _load_custom(p, _UNIT_TO_M[unit], unit, tuple(float(c) for c in rgba))
+        raw = _load_custom(p, _UNIT_TO_M[unit], unit, (float(rgba[0]), float(rgba[1]), float(rgba[2]), float(rgba[3])))
         if name is None:
             name = p.stem
             suffix = 2
@@ -881,7 +883,7 @@ def _simulation_mesh(raw: _RawObject, max_faces: int, cache_dir: Path | None) ->
         corner_uv = _transfer_uv(raw.vertices_m, raw.faces, corner_uv_src, vertices, faces)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {"vertices": vertices, "faces": faces}
+        arrays: dict[str, Any] = {"vertices": vertices, "faces": faces}
         if corner_uv is not None:
             arrays["corner_uv"] = corner_uv
         save_npz_atomic(path, **arrays)
@@ -1019,7 +1021,7 @@ def _id_ranges(ids: list[int]) -> str:
     if not ids:
         return "none (the library is empty)"
     ranges, start, prev = [], ids[0], ids[0]
-    for i in ids[1:] + [None]:  # type: ignore[list-item]
+    for i in [*ids[1:], None]:
         if i is not None and i == prev + 1:
             prev = i
             continue
@@ -1047,6 +1049,21 @@ def _validation_hint(name_or_id: str | int) -> str:
 def _check_split(split: str | None, what: str = "split") -> None:
     if split is not None and split not in SPLITS:
         raise UnknownSplitError(f"{what}={split!r}: pick one of {', '.join(repr(s) for s in SPLITS)}")
+
+
+def parse_mesh_arg(text: str) -> tuple[Path, str]:
+    """Split a user mesh ``PATH[:UNIT]`` (``--mesh``, a sweep config's ``meshes``) into the path and
+    the unit ``ObjectLibrary.add_mesh`` reads it in (mm, cm or m; mm when left out).
+
+    A colon followed by a path (``C:/x/mug.stl``) is part of the path; any other suffix that is no
+    unit raises ``MeshError`` rather than being read as part of a file name.
+    """
+    head, sep, tail = text.rpartition(":")
+    if sep and tail in _UNIT_TO_M:
+        return Path(head), tail
+    if sep and tail and "/" not in tail and "." not in tail:
+        raise MeshError(f"mesh {text!r}: unit {tail!r} is not one of {list(_UNIT_TO_M)}; write PATH or PATH:UNIT")
+    return Path(text), "mm"
 
 
 def default_cache_dir() -> Path:

@@ -405,7 +405,7 @@ class SceneRenderer:
             (self._handles.fill_light, lighting.fill_dir, lighting.fill_diffuse),
         ):
             d = np.asarray(direction, dtype=np.float64)
-            d = d / max(np.linalg.norm(d), 1e-9)
+            d = d / max(float(np.linalg.norm(d)), 1e-9)
             m.light_dir[idx] = d
             m.light_pos[idx] = -3.0 * d + np.array([0.0, 0.0, 0.75])
             m.light_diffuse[idx] = [diffuse] * 3

@@ -7,6 +7,8 @@ strings, so this stays light: no mujoco, no torch until an environment is made).
 
 from __future__ import annotations
 
+from typing import Any
+
 import gymnasium as gym
 
 __all__ = ["POSE_ENV_ID", "PICK_ENV_ID", "DECLUTTER_ENV_ID", "register_envs"]
@@ -22,7 +24,7 @@ def register_envs() -> None:
 
     registry = gym.envs.registration.registry
     # gymnasium's own checker breaks after a first reset that raises; ours replaces it
-    checked = {"disable_env_checker": True, "additional_wrappers": (CHECKER_WRAPPER_SPEC,)}
+    checked: dict[str, Any] = {"disable_env_checker": True, "additional_wrappers": (CHECKER_WRAPPER_SPEC,)}
     if POSE_ENV_ID not in registry:
         gym.register(id=POSE_ENV_ID, entry_point="tasks.envs.pose_env:OccludedPoseEnv", **checked)
     if PICK_ENV_ID not in registry:

@@ -255,13 +255,13 @@ _PRIOR_REGISTRATION = "fpfh-icp"
 #: 0.668 -> 0.727) but lost on the evaluation set (waldo 0.675 -> 0.650, sam6d 0.643 -> 0.633) and the
 #: standard sweep (0.629 -> 0.602, 0.612 -> 0.586), most on a thin clamp and two boxes, objects neither
 #: validation set has; so the presets keep the depth map's normals (docs/design-decisions.md).
-_PRIOR_NORMALS = {"prior_normals": "depth"}
+_PRIOR_NORMALS: dict[str, Any] = {"prior_normals": "depth"}
 #: Both presets keep a coarse hypothesis unrefined when the dense pass worsens its Eq. 3 fit
 #: (``refine_guard``): not in either paper, a guard against this project's under-trained dense
 #: stage, which moves poses the prior's kernel made precise off the surface. Given to both presets so
 #: that they still differ only in WALDO's extensions (waldo/weights/waldo.json
 #: meta.selection: seen-object validation UAR waldo 0.737 -> 0.833, sam6d 0.651 -> 0.807).
-_GUARD = {"pose_ranking": "fit", "refine_guard": True}
+_GUARD: dict[str, Any] = {"pose_ranking": "fit", "refine_guard": True}
 #: Both presets pool the hypotheses of a second, prior-free coarse pass and compare poses by Eq. 3
 #: times the squared depth consistency (``prior_free_pass``, ``fit_score``; not in either paper, the
 #: same for both; docs/design-decisions.md): with the guard, each preset's final pose
@@ -273,7 +273,7 @@ _GUARD = {"pose_ranking": "fit", "refine_guard": True}
 #: The second pass is skipped when the first pass's best pose agrees with the depth map on more than
 #: 90 % of its seeable surface (``prior_free_skip_above``): on the same sets that skipped 53-69 % of the
 #: second passes and cost at most 0.001 UAR (scored offline from the probe's candidates).
-_CANDIDATES = {"prior_free_pass": True, "prior_free_skip_above": 0.9, "fit_score": "eq3_depth"}
+_CANDIDATES: dict[str, Any] = {"prior_free_pass": True, "prior_free_skip_above": 0.9, "fit_score": "eq3_depth"}
 #: The coarse hypothesis budget of both presets (not one of WALDO's extensions, so the same for
 #: both): 3,000 triplets drawn, the 150 with the lowest residual scored by Eq. 3, half of the
 #: defaults (SAM-6D's 6,000 / 300). For latency, chosen on the two validation sets
@@ -281,7 +281,7 @@ _CANDIDATES = {"prior_free_pass": True, "prior_free_skip_above": 0.9, "fit_score
 #: untextured validation meshes) against 0.833 / 0.655 at K = 4 with the full budget; sam6d 0.822
 #: against 0.820 on seen objects. The dense stage does not draw hypotheses, so the dense phase of
 #: the networks leaves this choice standing.
-_BUDGET = {"hypothesis_samples": 3000, "hypothesis_keep": 150}
+_BUDGET: dict[str, Any] = {"hypothesis_samples": 3000, "hypothesis_keep": 150}
 
 
 def _waldo() -> WaldoConfig:
@@ -328,7 +328,7 @@ def _waldo_icp() -> WaldoConfig:
     )
 
 
-def _waldo_stages(name: str, stages: str) -> WaldoConfig:
+def _waldo_stages(name: str, stages: Literal["all", "prior_only", "network_only"]) -> WaldoConfig:
     # waldo with one of its two pose sources only (pipeline.stages): what the network and the
     # registration prior each earn. Nothing else changes, so neither was tuned.
     base = _waldo()

@@ -275,6 +275,9 @@ class WaldoEstimator:
         dev = self.device
         mdl = prepared.cloud
         mdl_ci = prepared.coarse_idx
+        # the network path: prepare() filled what prior_only leaves out
+        assert mdl_ci is not None and prepared.emb is not None
+        mdl_emb = prepared.emb
         pts_oc = torch.as_tensor(obs.points[obs_ci], device=dev)
         pts_mc = torch.as_tensor(mdl.points[mdl_ci], device=dev)
         obs_nrm_c = torch.as_tensor(obs.normals[obs_ci], device=dev)[None]
@@ -309,7 +312,7 @@ class WaldoEstimator:
             return self._logits(
                 "coarse",
                 lambda: self.net.coarse_logits(
-                    emb_o[:, obs_ci], pts_oc[None], obs_nrm_c, prepared.emb[:, mdl_ci], pts_mc[None], mdl_nrm_c,
+                    emb_o[:, obs_ci], pts_oc[None], obs_nrm_c, mdl_emb[:, mdl_ci], pts_mc[None], mdl_nrm_c,
                     all_blocks=False, geo_m=prepared.coarse_geo, prior_o=prior_o, prior_m=prior_m,
                     prior_pose=prior_pose_tensors([prior_], dev) if cfg.matcher.prior_kernel else None,
                     geo_o=geo_o,
@@ -382,7 +385,8 @@ class WaldoEstimator:
             R_cur, t_cur = R, t
             logits = self._logits(
                 "dense",
-                lambda R_cur=R_cur, t_cur=t_cur: dense_logits_under_poses(self.net, dense_o, dense_m, R_cur, t_cur, False, dev),
+                lambda R_cur=R_cur, t_cur=t_cur: dense_logits_under_poses(  # type: ignore[misc]  # bound per step
+                    self.net, dense_o, dense_m, R_cur, t_cur, False, dev),
                 pts_od, pts_md, obs,
             )
             result = pose_from_assignment(

@@ -31,6 +31,7 @@ thread, so the same input gives the same prior.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -142,7 +143,7 @@ def model_reference(model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
     return _REFERENCE_CACHE.get(model.points_mm, compute)
 
 
-def _fpfh_cloud(points: np.ndarray, normals: np.ndarray, settings: RegistrationSettings) -> tuple[object, object]:
+def _fpfh_cloud(points: np.ndarray, normals: np.ndarray, settings: RegistrationSettings) -> tuple[Any, Any]:
     """The voxel grid of a cloud and its FPFH histograms as an Open3D ``Feature`` (dims x points)."""
     import open3d as o3d
 
@@ -152,7 +153,7 @@ def _fpfh_cloud(points: np.ndarray, normals: np.ndarray, settings: RegistrationS
     return cloud, feature
 
 
-def _model_side(model_points: np.ndarray, model_normals: np.ndarray, settings: RegistrationSettings) -> tuple[object, object]:
+def _model_side(model_points: np.ndarray, model_normals: np.ndarray, settings: RegistrationSettings) -> tuple[Any, Any]:
     tag = (settings.voxel, settings.fpfh_radii)
     return _MODEL_CACHE.get(model_points, lambda: _fpfh_cloud(model_points, model_normals, settings), tag=tag)
 
@@ -164,8 +165,8 @@ def reference_cloud(model_points: np.ndarray, model_normals: np.ndarray) -> obje
 
 
 def point_to_plane_icp(
-    source: object, target: object, T: np.ndarray, distances: tuple[float, ...], iterations: int
-) -> tuple[np.ndarray, object]:
+    source: Any, target: Any, T: np.ndarray, distances: tuple[float, ...], iterations: int
+) -> tuple[np.ndarray, Any]:
     """Successive point-to-plane ICP stages (one per max correspondence distance) from ``T``
     (4x4, source -> target): the final transform and the last stage's Open3D result."""
     import open3d as o3d

@@ -141,14 +141,14 @@ class VerifiedEstimator:
         """The base's first ``budget`` hypotheses, (ICP-refined and) re-ranked by Eq. 3 x squared
         depth consistency, best first; the base's ``NoEstimate`` unchanged."""
         t_call = time.perf_counter()
-        result = self.base.estimate(observation, model)
+        result: Any = self.base.estimate(observation, model)  # a plug-in may return anything: checked below
         t_base = time.perf_counter() - t_call
         if isinstance(result, NoEstimate) or not isinstance(result, list | tuple) or not result:
-            return result
+            return result  # type: ignore[return-value]  # passed on as given, for the caller's checks to name
         kept = list(result)[: self.settings.budget]
         poses = _candidates(kept)
         if poses is None:  # not poses: returned as given, for the caller's checks to name
-            return result
+            return result  # type: ignore[return-value]
         t0 = time.perf_counter()
         base_timings = dict(getattr(kept[0], "timings_s", None) or {})
         with torch.inference_mode():

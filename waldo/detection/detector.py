@@ -196,7 +196,7 @@ class RgbdTemplateDetector:
         s = self.settings
         areas = np.array([int(p.mask.sum()) for p in proposals])
         remaining = {sig.obj_id: int(counts.get(sig.obj_id, 1)) for sig in sigs}
-        taken = np.zeros(proposals[0].mask.shape, dtype=bool) if proposals else None
+        taken = np.zeros(proposals[0].mask.shape if proposals else (0, 0), dtype=bool)
         out: list[Detection] = []
         chosen: dict[int, list[int]] = {sig.obj_id: [] for sig in sigs}
         order = np.dstack(np.unravel_index(np.argsort(-scores, axis=None), scores.shape))[0]

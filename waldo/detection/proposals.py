@@ -214,7 +214,7 @@ def _merge_similar(labels: np.ndarray, lab: np.ndarray, component_of: list[int],
     flat = labels.ravel()
     ok = flat >= 0
     counts = np.bincount(flat[ok], minlength=n).astype(np.float64)
-    means = np.stack([np.bincount(flat[ok], weights=lab.reshape(-1, 3)[ok, c], minlength=n) for c in range(3)], axis=1)
+    means = np.stack([np.bincount(flat[ok], weights=lab.reshape(-1, 3)[ok, c], minlength=n) for c in range(3)], axis=1).astype(np.float64)
     means /= np.maximum(counts, 1)[:, None]
     pairs = _adjacent_pairs(labels)
     cand = sorted(

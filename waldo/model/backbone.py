@@ -49,6 +49,8 @@ class ViTBlock(nn.Module):
 
 
 class ViTBackbone(nn.Module):
+    mean: torch.Tensor  # registered buffers, typed for the checker
+    std: torch.Tensor
     """(M, 3, S, S) images in [0, 1] -> (M, out_dim, S/p, S/p) feature maps.
 
     Patch tokens after each block in ``feature_blocks`` (1-based) are concatenated and projected

@@ -74,8 +74,10 @@ class WaldoNet(nn.Module):
             nn.Sequential(nn.Linear(prior_dim, width), nn.GELU(), nn.Linear(width, width)) if prior_dim > 0 else None
         )
         if self.prior_embed is not None:
-            nn.init.zeros_(self.prior_embed[2].weight)
-            nn.init.zeros_(self.prior_embed[2].bias)
+            last = self.prior_embed[2]
+            assert isinstance(last, nn.Linear)
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
         # the prior's kernel on the coarse assignment: observed point i and model point j gain
         # gain_b / tau * exp(-|R^T (p_i - t) - m_j|^2 / 2 sigma^2) logit in block b, so "the prior
         # puts them at the same place" is a similarity from step 0 (learnt: per-block gains, sigma)
@@ -147,6 +149,7 @@ class WaldoNet(nn.Module):
                 if f is None or f.shape[-1] != self.prior_dim:
                     raise ValueError(f"this network reads {self.prior_dim}-d registration-prior features; {name} is "
                                      f"{None if f is None else tuple(f.shape)}")
+            assert prior_o is not None and prior_m is not None  # checked just above
             x_o = x_o + self.prior_embed(prior_o.to(x_o.dtype))
             x_m = x_m + self.prior_embed(prior_m.to(x_m.dtype))
         logits = self.coarse(x_o, x_m, geo_o, geo_m, all_blocks=all_blocks)

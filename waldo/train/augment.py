@@ -434,7 +434,7 @@ def template_view_dirs(model: ObjectModel) -> np.ndarray:
     for view in model.templates:
         R = np.asarray(view.R_cam_obj, dtype=np.float64)
         c = -R.T @ np.asarray(view.t_cam_obj_mm, dtype=np.float64)  # camera centre in the model frame
-        dirs.append(c / max(np.linalg.norm(c), 1e-12))
+        dirs.append(c / max(float(np.linalg.norm(c)), 1e-12))
     return np.stack(dirs)
 
 

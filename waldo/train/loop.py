@@ -48,6 +48,7 @@ from waldo.checkpoint import save_checkpoint
 from waldo.config import WaldoConfig, config_from_dict, config_to_dict
 from waldo.errors import ConfigError
 from waldo.model.factory import build_network, count_parameters
+from waldo.model.network import WaldoNet
 from waldo.train.augment import AugmentConfig
 from waldo.train.curves import CURVE_COLUMNS, plot_curves, write_curves, write_validation
 from waldo.train.data import BatchStream, DataConfig, TrainBatch, TrainingWorld
@@ -144,7 +145,7 @@ COARSE_MODULES = (*PRIOR_MODULES, "coarse_in.", "coarse_geo.", "coarse.")
 DENSE_MODULES = ("dense_in.", "dense_geo.", "position.", "dense.")
 
 
-def _optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+def _optimizer(net: WaldoNet, cfg: TrainConfig) -> torch.optim.Optimizer:
     """AdamW; the registration prior's embedding and its kernel (if any) in groups of their own at
     ``prior_lr_mult``, the kernel's without weight decay.
     With ``freeze_backbone`` the backbone's parameters stop requiring grad and are left out."""
@@ -181,7 +182,7 @@ def _resolve_device(name: str) -> torch.device:
 
 
 def train_step(
-    net: torch.nn.Module,
+    net: WaldoNet,
     optimizer: torch.optim.Optimizer,
     batch: TrainBatch,
     waldo_cfg: WaldoConfig,

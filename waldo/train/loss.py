@@ -184,7 +184,7 @@ def symmetry_transforms(
     cont = [np.eye(4)]
     for axis, offset_mm in continuous[:1]:  # one continuous axis is all a rigid body can have
         axis = np.asarray(axis, dtype=np.float64)
-        axis = axis / max(np.linalg.norm(axis), 1e-12)
+        axis = axis / max(float(np.linalg.norm(axis)), 1e-12)
         offset = np.asarray(offset_mm, dtype=np.float64)
         for k in range(1, continuous_steps):
             R = _axis_angle(axis, 2.0 * math.pi * k / continuous_steps)

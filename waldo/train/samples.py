@@ -164,7 +164,8 @@ def forward_train(
     backbone_grad = torch.no_grad if frozen else contextlib.nullcontext
     with backbone_grad():
         obs_maps = net.encode_images(images_to_tensor(np.stack([s.obs.crop for s in samples]), device))
-    model_crops, offsets = [], []
+    model_crops: list[np.ndarray] = []
+    offsets: list[int] = []
     for s in samples:
         offsets.append(sum(len(c) for c in model_crops))
         model_crops.append(s.model.crops)
@@ -202,7 +203,9 @@ def forward_train(
         for b, s in enumerate(samples):
             if s.prior is None:
                 raise ValueError("this network reads a registration prior; build its samples with the same config")
-            feats.append(coarse_prior_features(s.prior, s.obs.points, s.model.points, ci_o[b], ci_m[b]))
+            f = coarse_prior_features(s.prior, s.obs.points, s.model.points, ci_o[b], ci_m[b])
+            assert f is not None  # a prior always gives features (a failed one, zeros)
+            feats.append(f)
         prior_o = as_tensor(np.stack([f[0] for f in feats]), device)
         prior_m = as_tensor(np.stack([f[1] for f in feats]), device)
     coarse = net.coarse_logits(

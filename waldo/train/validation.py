@@ -60,6 +60,7 @@ import torch
 from waldo.config import PipelineConfig, WaldoConfig, preset
 from waldo.errors import ConfigError
 from waldo.hypotheses import token_probabilities
+from waldo.model.network import WaldoNet
 from waldo.prior import NO_PRIOR, RegistrationPrior
 from waldo.train.augment import AugmentConfig
 from waldo.train.data import DataConfig, TrainingWorld, make_batch
@@ -217,8 +218,8 @@ def _prior_only_corr(
     (B, No, 3) matched to the model point (B, Nm, 3) nearest to R^T (p - t). A failed prior
     scores 0 (it implies none), a missing one (a network without a prior) NaN."""
     found = [p is not None and p.found for p in priors]
-    R = torch.as_tensor(np.stack([p.R if f else np.eye(3) for p, f in zip(priors, found, strict=True)]), dtype=obs.dtype, device=obs.device)
-    t = torch.as_tensor(np.stack([p.t if f else np.zeros(3) for p, f in zip(priors, found, strict=True)]), dtype=obs.dtype, device=obs.device)
+    R = torch.as_tensor(np.stack([p.R if f and p is not None else np.eye(3) for p, f in zip(priors, found, strict=True)]), dtype=obs.dtype, device=obs.device)
+    t = torch.as_tensor(np.stack([p.t if f and p is not None else np.zeros(3) for p, f in zip(priors, found, strict=True)]), dtype=obs.dtype, device=obs.device)
     in_model = (obs - t[:, None]) @ R  # rows of R^T (p - t)
     corr, _ = _corr_acc(torch.cdist(in_model, model).argmin(dim=2), model, obs_labels, obs_in_model)
     failed = torch.as_tensor([p is not None and not p.found for p in priors], device=obs.device)
@@ -276,7 +277,7 @@ def _mean_se(x: np.ndarray) -> tuple[float, float]:
 
 @torch.no_grad()
 def evaluate(
-    net: torch.nn.Module,
+    net: WaldoNet,
     vset: ValidationSet,
     waldo_cfg: WaldoConfig,
     loss_cfg: LossConfig,
