@@ -19,11 +19,10 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["register", "parse_mesh_arg"]
+__all__ = ["register"]
 
 log = logging.getLogger(__name__)
 
-_UNITS = ("mm", "cm", "m")
 #: Deterministic parts of ``frame.meta`` kept in each image's occlusion record (timings are not).
 _META_KEYS = ("tries", "search_evaluations", "occluder", "camera", "objects", "max_penetration_mm")
 
@@ -95,18 +94,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_run)
 
 
-def parse_mesh_arg(text: str) -> tuple[Path, str]:
-    """Split ``PATH[:UNIT]`` into (path, unit); the unit defaults to mm."""
-    head, sep, tail = text.rpartition(":")
-    if sep and tail in _UNITS:
-        return Path(head), tail
-    if sep and tail and "/" not in tail and "." not in tail:
-        from sim_scenes.errors import MeshError
-
-        raise MeshError(f"--mesh {text!r}: unit {tail!r} is not one of {list(_UNITS)}; write PATH or PATH:UNIT")
-    return Path(text), "mm"
-
-
 def _run(args: argparse.Namespace) -> int:
     from sim_scenes.dataset import DECILE_BANDS, parse_visibility_band, plan_requests
     from sim_scenes.errors import OcclusionRequestError
@@ -133,6 +120,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from sim_scenes.bop import ModelEntry
     from sim_scenes.dataset import ImageRequest, RenderedImage, SceneWorker, SceneWorkerSpec, generate_dataset
+    from sim_scenes.objects import parse_mesh_arg
 
     if args.split is not None and (args.objects or args.mesh):
         raise OcclusionRequestError(

@@ -262,7 +262,7 @@ def _decile_ints(values: Any) -> list[int]:
 
 def _absolute_mesh(spec: str) -> str:
     """``PATH[:UNIT]`` with an absolute path (workers and resumed runs may start elsewhere)."""
-    from tasks.cli.scenes import parse_mesh_arg
+    from sim_scenes.objects import parse_mesh_arg
 
     path, unit = parse_mesh_arg(str(spec))
     return f"{path.expanduser().resolve()}:{unit}"

@@ -1,9 +1,11 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
 
 from sim_scenes.errors import MeshError, UnknownObjectError, UnknownSplitError
-from sim_scenes.objects import SPLITS, TEST_OBJECTS, VALIDATION_OBJECTS, ObjectLibrary
+from sim_scenes.objects import SPLITS, TEST_OBJECTS, VALIDATION_OBJECTS, ObjectLibrary, parse_mesh_arg
 
 
 def _box_stl(path, extents_mm=(50.0, 60.0, 70.0), offset_mm=(100.0, -20.0, 35.0)):
@@ -304,3 +306,12 @@ def test_truncated_cache_entries_are_rebuilt_with_a_warning(tmp_path, caplog):
     for entry in entries:
         assert f"cache entry {entry} is unreadable" in caplog.text and "rebuilding it" in caplog.text
         np.load(entry)  # rewritten whole
+
+
+def test_mesh_argument_units():
+    assert parse_mesh_arg("mug.obj:cm") == (parse_mesh_arg("mug.obj")[0], "cm")
+    assert parse_mesh_arg("/data/mug.obj")[1] == "mm"
+    assert parse_mesh_arg("C:/x/mug.stl:m")[1] == "m"
+    assert parse_mesh_arg("C:/x/mug.stl") == (Path("C:/x/mug.stl"), "mm")  # a drive letter is no unit
+    with pytest.raises(MeshError, match=r"'mug.obj:inch': unit 'inch' is not one of \['mm', 'cm', 'm'\]"):
+        parse_mesh_arg("mug.obj:inch")

@@ -1,7 +1,6 @@
 import pytest
 
 from tasks.cli import main
-from tasks.cli.scenes import parse_mesh_arg
 
 
 def _run(capsys, *argv):
@@ -37,16 +36,6 @@ def test_bands_are_required_and_exclusive(capsys, tmp_path):
     with pytest.raises(SystemExit):
         main(["scenes", "--out", str(tmp_path), "--count", "1", "--deciles", "all", "--visibility", "0:0.1"])
     assert "not allowed with argument" in capsys.readouterr().err
-
-
-def test_mesh_argument_units():
-    assert parse_mesh_arg("mug.obj:cm") == (parse_mesh_arg("mug.obj")[0], "cm")
-    assert parse_mesh_arg("/data/mug.obj")[1] == "mm"
-    assert parse_mesh_arg("C:/x/mug.stl:m")[1] == "m"
-    from sim_scenes.errors import MeshError
-
-    with pytest.raises(MeshError, match="not one of"):
-        parse_mesh_arg("mug.obj:inch")
 
 
 # ---------------------------------------------------------------------------------------------
