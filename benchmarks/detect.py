@@ -1,4 +1,6 @@
-"""Detector speed per image: ``python -m benchmarks.detect --dataset DIR [--per-decile N] [--method rgbd-templates]``.
+"""Detector speed per image, wall clock and CPU, with the proposals / identification split.
+
+    waldo-bench bench detect --dataset DIR [--per-decile 2] [--method rgbd-templates] [--targets all]
 
 Runs the detector on the first N images of each visibility decile of a BOP dataset (default 2)
 and prints the median seconds per image, wall clock and this process's CPU time, with the
@@ -14,27 +16,34 @@ import statistics
 import time
 from pathlib import Path
 
-__all__ = ["main"]
+__all__ = ["add_arguments", "run"]
 
 
-def main(argv: list[str] | None = None) -> int:
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.detect", description=__doc__)
-    parser.add_argument("--dataset", type=Path, required=True)
-    parser.add_argument("--per-decile", type=int, default=2)
-    parser.add_argument("--method", default="rgbd-templates")
-    parser.add_argument("--targets", default="all")
-    args = parser.parse_args(argv)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``waldo-bench bench detect``."""
+    parser.add_argument("--dataset", type=Path, required=True, help="BOP dataset whose images are searched")
+    parser.add_argument("--per-decile", type=int, default=2, help="the first N images of each decile (default 2)")
+    parser.add_argument("--method", default="rgbd-templates", help="detector (default rgbd-templates)")
+    parser.add_argument("--targets", default="all", choices=("all", "bop19", "occlusion"),
+                        help="which targets file lists the objects searched (default all)")
 
+
+def run(args: argparse.Namespace) -> int:
+    """``waldo-bench bench detect``: detect on the chosen images and print the medians."""
     from sim_scenes.bop import BopDataset
     from sim_scenes.mesh_render import MeshRenderer
+    from tasks.errors import TasksError
     from tasks.evaluation.detect import DatasetDetector, image_candidates
     from tasks.evaluation.estimate import images_per_decile
 
+    if args.per_decile < 1:
+        raise TasksError(f"--per-decile {args.per_decile}: time at least 1 image per decile")
     dataset = BopDataset(args.dataset)
     chosen = images_per_decile(dataset, args.per_decile) or set()
     by_image = image_candidates(dataset, args.targets)
     images = sorted(k for k in by_image if k in chosen)
+    if not images:
+        raise TasksError(f"{args.dataset}: no image of the {args.targets!r} targets in the first {args.per_decile} of any decile")
     runner = DatasetDetector(dataset, args.method)
     rows = []
     with MeshRenderer() as renderer:
@@ -61,4 +70,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from benchmarks.options import run_as_script
+
+    run_as_script("detect")

@@ -1,8 +1,9 @@
-"""Benchmarks of the gymnasium environments: speed (median reset / step) and oracle pick success.
+"""Gymnasium environment speed (median reset / step) and oracle pick success per object.
 
-    python -m benchmarks.envs                 # speed: median reset and step of OccludedPick-v0
-    python -m benchmarks.envs --oracle        # oracle success per built-in object, fully visible
-    python -m benchmarks.envs --oracle --distractors 3 --occluders 3   # ... in clutter
+    waldo-bench bench envs                    # speed: median reset and step of OccludedPick-v0
+    waldo-bench bench envs --pose             # ... of OccludedPose-v0 (ground-truth poses as actions)
+    waldo-bench bench envs --oracle           # oracle success per built-in object, fully visible
+    waldo-bench bench envs --oracle --distractors 3 --occluders 3   # ... in clutter
 
 Speed: ``--episodes`` episodes of ``OccludedPick-v0`` at the default image size with the
 oracle grasp as the action; the first episode (which builds the renderers and loads meshes) is
@@ -17,7 +18,6 @@ the ground-truth pose. Reports per object: episodes, how many had an executable 
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 from collections.abc import Sequence
@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm import tqdm
 
-__all__ = ["SpeedResult", "OracleRow", "benchmark_speed", "benchmark_oracle", "main"]
+__all__ = ["SpeedResult", "OracleRow", "benchmark_speed", "benchmark_oracle", "add_arguments", "run"]
 
 
 @dataclass(frozen=True)
@@ -176,33 +176,27 @@ def _print_oracle(rows: Sequence[OracleRow], pickable: Sequence[str]) -> None:
         )
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Command-line entry: prints medians (speed) or the per-object oracle table."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    parser = argparse.ArgumentParser(
-        prog="python -m benchmarks.envs", description=__doc__.split("\n")[0]
-    )
-    parser.add_argument(
-        "--oracle", action="store_true", help="oracle pick success per object instead of speed"
-    )
-    parser.add_argument("--episodes", type=int, default=10, help="episodes (per object with --oracle)")
-    parser.add_argument(
-        "--objects", nargs="*", default=None, help="object names or ids (--oracle; default: all)"
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``waldo-bench bench envs``."""
+    parser.add_argument("--oracle", action="store_true", help="oracle pick success per object instead of speed")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes (per object with --oracle; default 10)")
+    parser.add_argument("--objects", nargs="*", default=None, help="object names or ids (--oracle; default: all)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--pose", action="store_true", help="time OccludedPose-v0 instead of OccludedPick-v0")
-    parser.add_argument(
-        "--distractors", type=int, default=0, help="--oracle: clutter objects around the target"
-    )
+    parser.add_argument("--distractors", type=int, default=0, help="--oracle: clutter objects around the target")
     parser.add_argument("--occluders", type=int, default=0, help="--oracle: occluder objects available")
     parser.add_argument(
-        "--no-avoid",
-        action="store_true",
-        help="--oracle: ignore the clutter seen in depth when choosing the grasp",
+        "--no-avoid", action="store_true", help="--oracle: ignore the clutter seen in depth when choosing the grasp"
     )
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``waldo-bench bench envs``: print the speed medians or the per-object oracle table."""
+    import tasks
+    from tasks.errors import TasksError
+
     if args.episodes < 1:
-        parser.error("--episodes must be >= 1")
+        raise TasksError(f"--episodes {args.episodes}: run at least 1 episode")
     if args.oracle:
         from tasks.envs.pick_env import PICKABLE_OBJECTS
 
@@ -211,8 +205,6 @@ def main(argv: list[str] | None = None) -> int:
         )
         _print_oracle(rows, PICKABLE_OBJECTS)
         return 0
-    import tasks
-
     env_id = tasks.POSE_ENV_ID if args.pose else tasks.PICK_ENV_ID
     result = benchmark_speed(args.episodes, args.seed, env_id=env_id)
     what = "ground-truth poses" if args.pose else "oracle grasps"
@@ -226,4 +218,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from benchmarks.options import run_as_script
+
+    run_as_script("envs")

@@ -1,36 +1,42 @@
-"""Latency benchmark of the estimators: per-stage medians per instance, peak memory, and the
-one-off template preparation cost, on this machine's CPU.
+"""Estimator latency per stage, peak memory and the one-off template preparation cost.
+
+    waldo-bench bench estimator [--methods waldo,sam6d] [--instances 20] [--threads 2] [--seed 0] [--out bench.json]
+
+Prints per-instance medians of every stage (preparation, backbone, coarse, hypotheses, dense
+sampling, dense per refinement step, total, cpu_total) for each method on this machine's CPU,
+against the targets (waldo <= 0.35 s, sam6d <= 0.25 s, peak memory <= 2 GB), and the one-off
+per-object template cost separately.
 
 ``run_estimator_benchmark(renderer)`` renders a procedural colour-patterned object (or the mesh
 given) with the ``TemplateRenderer`` it is handed (waldo never imports a simulator), builds
 partially occluded observations at random poses, and times ``waldo`` and ``sam6d``. Weights do
 not change the amount of work, so without trained weights it measures randomly initialised
-networks (and says so). ``waldo-bench bench`` is the command-line entry.
+networks (and says so).
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import logging
 import resource
 import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-import trimesh
 from tqdm import tqdm
 
-from waldo.checkpoint import default_weights_path
-from waldo.config import preset
-from waldo.geometry import random_rotation
-from waldo.pipeline import WaldoEstimator
-from waldo.templates import TemplateSettings, prepare_object_model
-from waldo.types import NoEstimate, Observation, TemplateRenderer
+from benchmarks.options import add_estimator_options, check_threads
 
-__all__ = ["BenchmarkReport", "benchmark_object", "run_estimator_benchmark", "format_report"]
+if TYPE_CHECKING:
+    import trimesh
+
+    from waldo.types import Observation, TemplateRenderer
+
+__all__ = ["BenchmarkReport", "benchmark_object", "run_estimator_benchmark", "format_report", "add_arguments", "run"]
 
 logger = logging.getLogger(__name__)
 
@@ -62,6 +68,8 @@ class BenchmarkReport:
 
 def benchmark_object(seed: int = 0) -> trimesh.Trimesh:
     """A 90 x 60 x 40 mm box with random vertex colours (subdivided so colours vary)."""
+    import trimesh
+
     mesh = trimesh.creation.box(extents=(90.0, 60.0, 40.0)).subdivide().subdivide()
     rng = np.random.default_rng(seed)
     colours = rng.integers(30, 255, size=(len(mesh.vertices), 4)).astype(np.uint8)
@@ -72,6 +80,9 @@ def benchmark_object(seed: int = 0) -> trimesh.Trimesh:
 
 def _observations(renderer: TemplateRenderer, mesh: trimesh.Trimesh, n: int, rng: np.random.Generator) -> list[Observation]:
     """n 640x480 views at random poses, each cut by a random half-plane (10-90 % visible)."""
+    from waldo.geometry import random_rotation
+    from waldo.types import Observation
+
     K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
     out = []
     for i in range(n):
@@ -107,6 +118,14 @@ def run_estimator_benchmark(
     weights: method -> checkpoint path; default the shipped weights where present, else random
     initialisation (latency does not depend on the weight values).
     """
+    import torch
+
+    from waldo.checkpoint import default_weights_path
+    from waldo.config import preset
+    from waldo.pipeline import WaldoEstimator
+    from waldo.templates import TemplateSettings, prepare_object_model
+    from waldo.types import NoEstimate
+
     torch.set_num_threads(threads)
     rng = np.random.default_rng(seed)
     mesh = mesh if mesh is not None else benchmark_object(seed)
@@ -178,3 +197,40 @@ def format_report(report: BenchmarkReport) -> str:
         + ", ".join(f"{n} model features {v:.2f} s" for n, v in report.model_features_s.items())
     )
     return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``waldo-bench bench estimator``."""
+    add_estimator_options(parser, "comma-separated presets, of waldo and sam6d (default waldo,sam6d)")
+    parser.add_argument("--instances", type=int, default=20, help="timed instances per method (default 20)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``waldo-bench bench estimator``: time the presets and print the report."""
+    from sim_scenes.mesh_render import MeshRenderer
+    from tasks.errors import TasksError
+    from tasks.methods import parse_weights
+
+    check_threads(args.threads)
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    unknown = [m for m in methods if m not in TARGETS_S]
+    if unknown or not methods:
+        raise TasksError(f"--methods {args.methods!r}: the estimator benchmark times the presets waldo and sam6d; "
+                         "compare other methods with waldo-bench bench methods --dataset DIR")
+    if args.instances < 1:
+        raise TasksError(f"--instances {args.instances}: time at least 1 instance")
+    weights = parse_weights(args.weights)
+    with MeshRenderer() as renderer:
+        report = run_estimator_benchmark(
+            renderer, methods, args.instances, args.seed, args.threads, weights, progress=not args.no_progress
+        )
+    print(format_report(report))
+    if args.out is not None:
+        args.out.write_text(json.dumps(report.to_json(), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    from benchmarks.options import run_as_script
+
+    run_as_script("estimator")

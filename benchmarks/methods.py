@@ -1,15 +1,21 @@
-"""One benchmark comparing every method on one set of instances (``waldo-bench bench --dataset``).
+"""Every method side by side on one BOP dataset's occlusion targets: latency, memory, UAR and AR.
 
-Each method runs in its own spawned process so that its peak memory (``ru_maxrss``) is its own;
+    waldo-bench bench methods --methods waldo,sam6d,vit-ransac,fpfh-icp --dataset DIR [--per-decile N] [--md results/bench.md]
+
+Each method (any of ``tasks.methods``) runs in its own spawned process so that its peak memory (``ru_maxrss``) is its own;
 the process estimates every occlusion target of the dataset (one per image, the instance whose
 visibility the generator controlled) from the ground-truth visible mask. The main process then
 scores all methods with the same BOP19 errors (``tasks.scoring``, preset ``occlusion``) and
 prints latency (median, p90 per instance; template preparation excluded and reported apart),
-peak memory and UAR / AR, each with its ratio to ``waldo``.
+peak memory and UAR / AR, each with its ratio to ``waldo``, and writes the table with the
+machine and the command to ``--md``.
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import json
 import os
 import platform
 import resource
@@ -23,8 +29,9 @@ from typing import Any
 import numpy as np
 
 from atomic_files import write_text_atomic
+from benchmarks.options import add_estimator_options, check_threads
 
-__all__ = ["MethodResult", "run_method_benchmark", "format_table", "markdown_table"]
+__all__ = ["MethodResult", "run_method_benchmark", "format_table", "markdown_table", "write_markdown", "add_arguments", "run"]
 
 
 @dataclass(frozen=True)
@@ -188,3 +195,43 @@ def write_markdown(path: str | os.PathLike[str], text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, text)
     return path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``waldo-bench bench methods``."""
+    parser.add_argument("--dataset", type=Path, required=True, help="BOP dataset whose occlusion targets every method estimates")
+    add_estimator_options(parser, "comma-separated methods, any of tasks.methods (default waldo,sam6d)")
+    parser.add_argument("--per-decile", type=int, default=None, help="only the first N images of each decile")
+    parser.add_argument("--md", type=Path, default=Path("results/bench.md"), help="markdown report path (default results/bench.md)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``waldo-bench bench methods``: benchmark, print the table, write ``--md`` (and ``--out``)."""
+    import shlex
+    import subprocess
+
+    from tasks.methods import parse_methods, parse_weights
+
+    check_threads(args.threads)
+    methods = parse_methods(args.methods)
+    weights = parse_weights(args.weights)
+    results = run_method_benchmark(args.dataset, methods, weights, seed=args.seed, threads=args.threads, per_decile=args.per_decile)
+    print(format_table(results))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
+    except OSError:
+        commit = ""
+    parts = ["waldo-bench", "bench", "methods", "--methods", ",".join(methods), "--dataset", str(args.dataset), "--seed", str(args.seed)]
+    parts += [f"--weights={w}" for w in args.weights] + ([f"--per-decile={args.per_decile}"] if args.per_decile is not None else [])
+    command = " ".join(shlex.quote(p) for p in parts)
+    path = write_markdown(args.md, markdown_table(results, command, args.dataset, commit))
+    print(f"\nwritten to {path}")
+    if args.out is not None:
+        args.out.write_text(json.dumps([dataclasses.asdict(r) for r in results], indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    from benchmarks.options import run_as_script
+
+    run_as_script("methods")

@@ -1,12 +1,12 @@
-"""Scene-generation speed benchmark: controlled-visibility scenes with 8 objects at 640x480.
+"""Scene-generation speed (controlled-visibility scenes, 8 objects, 640x480) and decile hit rate.
+
+    waldo-bench bench scenes [--scenes 20] [--seed 0]     # medians per scene and per stage
+    waldo-bench bench scenes --hit-rate N                 # N requests per visibility decile: bands met
 
 Each scene: target + 4 distractors + 3 occluders (8 objects), physics settling, occlusion
 search for a visibility decile (cycling through all ten), then RGB-D, segmentation and every
 instance's amodal mask at full resolution. Printed: medians per scene of the total and of each
 stage, and the ratio of the total to the renders no scene can avoid (one full-resolution pass).
-
-Run: ``MUJOCO_GL=egl python -m benchmarks.scenes --scenes 20 --seed 0``.
-``--hit-rate N`` instead requests N scenes per visibility decile and prints how many met their band.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-__all__ = ["run_scene_benchmark", "run_decile_hit_rate"]
+__all__ = ["run_scene_benchmark", "run_decile_hit_rate", "add_arguments", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -175,21 +175,30 @@ def _print(r: dict[str, Any]) -> None:
     print(f"  machine: {r['cpu_count']} CPUs, load average {load}; one-off setup {r['setup_s']:.1f} s")
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``waldo-bench bench scenes``."""
     parser.add_argument("--scenes", type=int, default=20, help="scenes to time (default 20)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--hit-rate", type=int, default=0, metavar="N",
                         help="instead of timing, request N scenes per visibility decile and report the bands met")
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``waldo-bench bench scenes``: time scenes, or with ``--hit-rate`` count the bands met."""
+    from tasks.errors import TasksError
+
+    if args.hit_rate < 0 or (not args.hit_rate and args.scenes < 1):
+        raise TasksError(f"--scenes {args.scenes} --hit-rate {args.hit_rate}: time at least 1 scene, or request N >= 1 per decile")
     if args.hit_rate:
         run_decile_hit_rate(args.hit_rate, seed=10000 + args.seed, width=args.width, height=args.height)
     else:
         run_scene_benchmark(args.scenes, args.seed, args.width, args.height)
+    return 0
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    main()
+    from benchmarks.options import run_as_script
+
+    run_as_script("scenes")

@@ -1,6 +1,6 @@
-"""Speed benchmark of pose scoring (target: 1,000 instances in at most 60 s on 2 CPU cores).
+"""Pose-scoring speed (target: 1,000 instances in at most 60 s on 2 CPU cores).
 
-    MUJOCO_GL=egl python -m benchmarks.scoring [--instances 1000] [--seed 0] [--renderer]
+    waldo-bench bench scoring [--instances 1000] [--seed 0] [--renderer]
 
 Builds a seeded synthetic workload outside the timed region: 640x480 images with 2-4 procedural
 objects each (a box, a cylinder with BOP's continuous + discrete symmetries, i.e. 630 symmetry
@@ -17,17 +17,20 @@ import argparse
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
-from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from sim_scenes.conventions import intrinsics_from_fovy
 from sim_scenes.types import InstanceGT, ModelInfo
-from tasks.scoring.recall import ScoredPose, ScoringImage, ScoringModel, score_image, summarize
 
-__all__ = ["BenchmarkResult", "build_workload", "run_benchmark", "benchmark_renderer", "main"]
+if TYPE_CHECKING:
+    import trimesh
+
+    from tasks.scoring.recall import ScoredPose, ScoringImage, ScoringModel
+
+__all__ = ["BenchmarkResult", "build_workload", "run_benchmark", "benchmark_renderer", "add_arguments", "run"]
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,9 @@ class BenchmarkResult:
 
 def _models() -> dict[int, ScoringModel]:
     """Four procedural objects spanning the symmetry and vertex-count range of real models."""
+    import trimesh
+
+    from tasks.scoring.recall import ScoringModel
 
     def info(obj_id: int, mesh: trimesh.Trimesh, **sym: object) -> ModelInfo:
         lo, hi = mesh.bounds
@@ -83,6 +89,9 @@ def build_workload(
     n_instances: int, rng: np.random.Generator, renderer: object, width: int = 640, height: int = 480
 ) -> tuple[dict[int, ScoringModel], list[ScoringImage], list[ScoredPose]]:
     """Seeded images, ground truth and noisy estimates with ``n_instances`` targets in all."""
+    from scipy.spatial.transform import Rotation
+
+    from tasks.scoring.recall import ScoredPose, ScoringImage
     models = _models()
     K = intrinsics_from_fovy(45.0, width, height)
     images: list[ScoringImage] = []
@@ -130,6 +139,7 @@ def _gt(obj_id: int, R: np.ndarray, t: np.ndarray, visib: float) -> InstanceGT:
 def run_benchmark(n_instances: int = 1000, seed: int = 0) -> BenchmarkResult:
     """Time scoring of ``n_instances`` synthetic targets; prints and returns the figures."""
     from sim_scenes.mesh_render import MeshRenderer
+    from tasks.scoring.recall import score_image, summarize
 
     rng = np.random.default_rng(seed)
     with MeshRenderer() as renderer:
@@ -198,15 +208,19 @@ def benchmark_renderer(repeats: int = 50, width: int = 640, height: int = 480) -
     return medians
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m benchmarks.scoring``."""
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--instances", type=int, default=1000)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``waldo-bench bench scoring``."""
+    parser.add_argument("--instances", type=int, default=1000, help="scored instances (default 1000)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--renderer", action="store_true", help="also time MeshRenderer calls")
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``waldo-bench bench scoring``: build the workload, time the scoring, print the figures."""
+    from tasks.errors import TasksError
+
+    if args.instances < 1:
+        raise TasksError(f"--instances {args.instances}: score at least 1 instance")
     if args.renderer:
         benchmark_renderer()
     run_benchmark(args.instances, args.seed)
@@ -214,4 +228,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from benchmarks.options import run_as_script
+
+    run_as_script("scoring")

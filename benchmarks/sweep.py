@@ -1,13 +1,17 @@
-"""Benchmarks of the sweep's execution: executors, workers and factor levels.
+"""Sweep execution: executors and workers, the Ray actors' memory, the cost of a factor level.
 
-    python -m benchmarks.sweep executors [--per-decile 2] [--methods fpfh-icp]
-    python -m benchmarks.sweep levels [--per-decile 1] [--levels 3]
+    waldo-bench bench sweep executors [--per-decile 2] [--methods fpfh-icp]
+    waldo-bench bench sweep memory [--methods fpfh-icp]
+    waldo-bench bench sweep levels [--per-decile 1] [--levels 3]
 
 ``executors``: the same small sweep (all deciles, ``--per-decile`` instances, picks off, no
 recording) under ``--executor local`` and ``ray`` with 1 and 2 workers, each into a fresh folder
-(the object cache warm). Prints wall time, instances per minute, each against local with 1
-worker, and for Ray the actors' peak resident memory. Wall time includes the start-up (spawning
-processes or starting Ray and its actors); start-up is measured alone as a sweep of 1 instance.
+(the object cache warm). Prints wall time and instances per minute, each against local with 1
+worker. Wall time includes the start-up (spawning processes or starting Ray and its actors);
+start-up is measured alone as a sweep of 1 instance.
+
+``memory``: the peak resident memory of each of 2 Ray actors after a sweep of 1 instance per
+decile (for a cluster's memory request).
 
 ``levels``: the cost of a factor level against the cost of an instance: the same scenes with 1
 depth-noise level and with ``--levels`` levels, in-process. (T_L - T_1) / ((L - 1) x scenes) is
@@ -20,11 +24,10 @@ import argparse
 import os
 import tempfile
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["time_sweep", "main"]
+__all__ = ["time_sweep", "add_arguments", "run"]
 
 
 def time_sweep(out: Path, **config: Any) -> float:
@@ -91,16 +94,24 @@ def _levels(args: argparse.Namespace, tmp: Path) -> None:
           f"({per_level / per_instance:.2f} of an instance)")
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.sweep", description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("executors", "memory", "levels"))
-    parser.add_argument("--methods", default="fpfh-icp")
-    parser.add_argument("--per-decile", type=int, default=2)
-    parser.add_argument("--levels", type=int, default=3)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``waldo-bench bench sweep``."""
+    parser.add_argument("what", choices=("executors", "memory", "levels"), help="what to measure")
+    parser.add_argument("--methods", default="fpfh-icp", help="comma-separated methods swept (default fpfh-icp)")
+    parser.add_argument("--per-decile", type=int, default=2, help="instances per decile (default 2)")
+    parser.add_argument("--levels", type=int, default=3, help="levels: depth-noise levels of the many-level sweep (default 3)")
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``waldo-bench bench sweep``: time the executors, the actors' memory or the factor levels."""
+    from tasks.errors import TasksError
+
+    if args.per_decile < 1:
+        raise TasksError(f"--per-decile {args.per_decile}: sweep at least 1 instance per decile")
+    if args.what == "levels" and args.levels < 2:
+        raise TasksError(f"--levels {args.levels}: the marginal cost of a level needs at least 2 levels")
     with tempfile.TemporaryDirectory(prefix="waldo-bench-sweep-") as tmp:
         if args.what == "executors":
             _executors(args, Path(tmp))
@@ -112,4 +123,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from benchmarks.options import run_as_script
+
+    run_as_script("sweep")

@@ -4,17 +4,22 @@ keeps the conclusions)."""
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import fnmatch
 import importlib.util
 import io
 import re
+import shlex
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
+import tasks.cli.bench
+from benchmarks import BENCHMARKS
 from tasks.cli import COMMANDS, main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,17 +120,86 @@ def test_every_module_and_script_the_readme_names_exists():
     text = README.read_text()
     modules = re.findall(r"python -m ([\w.]+)", text)
     scripts = re.findall(r"bash (scripts/[\w./-]+\.sh)", text)
-    assert modules and scripts
+    assert scripts
     assert [m for m in modules if importlib.util.find_spec(m) is None] == []
     assert [s for s in scripts if not (ROOT / s).is_file()] == []
 
 
-@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("command", [*COMMANDS, *(f"bench {name}" for name in BENCHMARKS)])
 def test_subcommand_help_runs(command, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        main([command, "--help"])
+        main([*command.split(), "--help"])
     assert exit_info.value.code == 0
     assert f"waldo-bench {command}" in capsys.readouterr().out
+
+
+#: Files whose benchmark commands must run as written (docs/CHANGELOG.md tells history).
+BENCH_DOCS = ("README.md", "CONTRIBUTING.md", "docs/*.md", "results/*.md", "results/*/*.md", "waldo/*.md",
+              "waldo/*/*.md", "benchmarks/*.md", "benchmarks/*/*.md", "scripts/*.sh")
+#: A benchmark command (``$wb`` is scripts/results.sh's name for the venv's waldo-bench), up to a comment.
+BENCH_COMMAND = re.compile(r"(?:waldo-bench|\$wb) bench\b([^`#\n]*)")
+#: A placeholder such as ``DIR`` or ``N``: parsed as a value that every option takes.
+PLACEHOLDER = re.compile(r"^[A-Z][A-Z_]*$")
+
+
+def _documented_bench_commands() -> list[tuple[str, str]]:
+    """(file, text after ``bench``) of every benchmark command in BENCH_DOCS; an inline code span
+    may wrap over lines, a fenced block's lines are commands of their own."""
+    found = []
+    for pattern in BENCH_DOCS:
+        for path in sorted(ROOT.glob(pattern)):
+            rel = path.relative_to(ROOT).as_posix()
+            if rel == "docs/CHANGELOG.md":
+                continue
+            text = path.read_text()
+            if path.suffix == ".md":
+                blocks = re.findall(r"```.*?```", text, re.S)
+                rest = re.sub(r"```.*?```", "", text, flags=re.S)
+                spans = [m.replace("\n", " ") for m in re.findall(r"`([^`]+)`", rest)]
+                text = "\n".join([*blocks, *spans])
+            found += [(rel, m.group(1).strip()) for m in BENCH_COMMAND.finditer(text.replace("\\\n", " "))]
+    return found
+
+
+def test_every_documented_benchmark_command_parses():
+    parser = argparse.ArgumentParser(prog="waldo-bench")
+    tasks.cli.bench.register(parser.add_subparsers(dest="command"))
+    commands = _documented_bench_commands()
+    assert len(commands) >= len(BENCHMARKS)
+    bad = []
+    for rel, rest in commands:
+        tokens = shlex.split(rest.replace("\\|", "|"))
+        if not tokens or tokens[0] in ("--help", "-h", "NAME"):
+            continue
+        if tokens[0] not in BENCHMARKS:
+            bad.append(f"{rel}: waldo-bench bench {rest}: {tokens[0]!r} is not one of {BENCHMARKS}")
+            continue
+        if any(c in rest for c in "[|") or "..." in rest:
+            continue  # a usage line with alternatives: the name is checked, not the options
+        argv = ["bench", *("1" if PLACEHOLDER.match(t) else t for t in tokens)]
+        with contextlib.redirect_stderr(io.StringIO()) as err, contextlib.suppress(SystemExit):
+            parser.parse_args(argv)
+        if err.getvalue():
+            bad.append(f"{rel}: waldo-bench bench {rest}: {err.getvalue().strip().splitlines()[-1]}")
+    assert not bad, "documented benchmark commands that waldo-bench bench refuses:\n" + "\n".join(bad)
+
+
+def test_every_documented_benchmark_module_exists():
+    modules = set()
+    for pattern in BENCH_DOCS:
+        for path in ROOT.glob(pattern):
+            modules.update(re.findall(r"python3? -m (benchmarks(?:\.[a-z_]+)*)\b(?!\.[A-Z])", path.read_text()))
+    assert modules, "no python -m benchmarks... command found"
+    assert sorted(m for m in modules if importlib.util.find_spec(m) is None) == []
+
+
+def test_bench_runs_from_outside_the_repository(tmp_path):
+    """The installed ``waldo-bench`` script finds this project's benchmarks, not another
+    distribution's top-level ``benchmarks`` (dash, an open3d dependency, ships one)."""
+    code = "import sys; from tasks.cli import main; sys.exit(main(['bench', 'scoring', '--help']))"
+    run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert "waldo-bench bench scoring" in run.stdout
 
 
 @pytest.mark.slow

@@ -1,103 +1,66 @@
-"""``waldo-bench bench``: estimator latency per stage, peak memory, template preparation cost.
+"""``waldo-bench bench NAME``: the project's benchmarks, one subcommand per module of ``benchmarks``.
 
-    waldo-bench bench [--methods waldo,sam6d] [--instances 20] [--threads 2] [--seed 0] [--out bench.json]
-    waldo-bench bench --methods waldo,sam6d,vit-ransac,fpfh-icp --dataset DIR [--md results/bench.md]
+    waldo-bench bench estimator [--methods waldo,sam6d] [--instances 20]   # per-stage latency, memory
+    waldo-bench bench methods --dataset DIR [--methods A,B,...]            # every method side by side
+    waldo-bench bench scenes [--scenes 20] [--hit-rate N]                  # scene generation speed
+    waldo-bench bench scoring [--instances 1000]                           # pose-scoring speed
+    waldo-bench bench envs [--oracle]                                      # environment speed, oracle picks
+    waldo-bench bench sweep executors|memory|levels                        # sweep execution
+    waldo-bench bench detect --dataset DIR                                 # detector speed per image
 
-Prints per-instance medians of every stage (preparation, backbone, coarse, hypotheses, dense
-sampling, dense per refinement step, total) for each method on this machine's CPU, against the
-targets (waldo <= 0.35 s, sam6d <= 0.25 s, peak memory <= 2 GB), and the one-off per-object
-template cost separately (``benchmarks.estimator``).
-
-With ``--dataset``, every method (any of ``tasks.methods``) runs over the same instances of a
-BOP dataset (each image's occlusion target), each in its own process, and the command prints
-median / p90 latency per instance, peak memory, UAR and AR with each figure's ratio to
-``waldo``, and writes the table with the machine and command to ``--md`` (``benchmarks.methods``).
+``waldo-bench bench NAME --help`` lists a benchmark's options. Each prints its numbers on this
+machine; on a shared machine see CONTRIBUTING.md on timings.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import importlib
+import importlib.util
+import sys
 from pathlib import Path
+from types import ModuleType
 
-__all__ = ["register", "run"]
+__all__ = ["register"]
+
+
+def _project_benchmarks() -> ModuleType:
+    """This project's ``benchmarks`` package, even where another distribution's shadows it.
+
+    dash (a dependency of open3d) ships a top-level ``benchmarks`` package of its own, found
+    before this one by the installed ``waldo-bench`` script (the editable install's finder comes
+    after site-packages); ours sits beside ``tasks``, so it is loaded from there in its place.
+    Renaming the package would remove the clash for good.
+    """
+    module = importlib.import_module("benchmarks")
+    if hasattr(module, "BENCHMARKS"):
+        return module
+    root = Path(__file__).resolve().parents[2] / "benchmarks"
+    spec = importlib.util.spec_from_file_location("benchmarks", root / "__init__.py", submodule_search_locations=[str(root)])
+    if spec is None or spec.loader is None or not (root / "__init__.py").is_file():
+        raise ImportError(f"the project's benchmarks package is not beside tasks ({root}); {module.__file__} is another one")
+    for name in [n for n in sys.modules if n == "benchmarks" or n.startswith("benchmarks.")]:
+        del sys.modules[name]
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["benchmarks"] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add the ``bench`` subcommand."""
+    """Add the ``bench`` subcommand, with one subcommand per entry of ``benchmarks.BENCHMARKS``."""
     parser = subparsers.add_parser(
-        "bench", help="per-stage latency of the estimators", description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        "bench", help="benchmarks: estimator latency, methods side by side, scenes, scoring, envs, sweep, detector",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--methods", default="waldo,sam6d", help="comma-separated presets (default waldo,sam6d)")
-    parser.add_argument("--instances", type=int, default=20, help="timed instances per method (default 20)")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--weights", action="append", default=[], metavar="METHOD=PATH", help="checkpoint per method")
-    parser.add_argument("--out", type=Path, default=None, help="also write the report as JSON")
-    parser.add_argument("--dataset", type=Path, default=None, help="compare methods on this BOP dataset's occlusion targets")
-    parser.add_argument("--per-decile", type=int, default=None, help="with --dataset: only the first N images of each decile")
-    parser.add_argument("--md", type=Path, default=Path("results/bench.md"), help="with --dataset: markdown report path")
-    parser.add_argument("--no-progress", action="store_true")
-    parser.set_defaults(handler=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    """Handler of ``waldo-bench bench``."""
-    import os
-
-    # libgomp's spinning workers collapse under CPU contention (a 2-thread estimate went from 0.56 s
-    # to 7.5 s on a shared 2-core machine); passive waiting costs nothing when the cores are free.
-    # Must be set before torch loads its OpenMP runtime; an explicit user setting wins.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    from benchmarks.estimator import format_report, run_estimator_benchmark
-    from sim_scenes.mesh_render import MeshRenderer
-    from tasks.errors import TasksError
-    from tasks.methods import parse_weights
-
-    if args.threads < 1:  # torch.set_num_threads(0) raises a bare RuntimeError deep in a worker
-        raise TasksError(f"--threads {args.threads}: torch needs at least one thread; pass --threads 1 or more (default 2)")
-    if args.dataset is not None:
-        return _run_methods(args)
-    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
-    unknown = [m for m in methods if m not in ("waldo", "sam6d")]
-    if unknown or not methods:
-        raise TasksError(f"--methods {args.methods!r}: bench times the presets waldo and sam6d")
-    if args.instances < 1:
-        raise TasksError("--instances must be at least 1")
-    weights = parse_weights(args.weights)
-    with MeshRenderer() as renderer:
-        report = run_estimator_benchmark(
-            renderer, methods, args.instances, args.seed, args.threads, weights, progress=not args.no_progress
+    benches = parser.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
+    for name in _project_benchmarks().BENCHMARKS:
+        # each module imports its heavy dependencies inside run(), so building the parser stays fast
+        module = importlib.import_module(f"benchmarks.{name}")
+        doc = module.__doc__ or ""
+        bench = benches.add_parser(
+            name, help=doc.split("\n", 1)[0].rstrip("."), description=doc,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
         )
-    print(format_report(report))
-    if args.out is not None:
-        args.out.write_text(json.dumps(report.to_json(), indent=2))
-    return 0
-
-
-def _run_methods(args: argparse.Namespace) -> int:
-    import shlex
-    import subprocess
-
-    from benchmarks.methods import format_table, markdown_table, run_method_benchmark, write_markdown
-    from tasks.methods import parse_methods, parse_weights
-
-    methods = parse_methods(args.methods)
-    weights = parse_weights(args.weights)
-    results = run_method_benchmark(args.dataset, methods, weights, seed=args.seed, threads=args.threads, per_decile=args.per_decile)
-    print(format_table(results))
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()
-    except OSError:
-        commit = ""
-    parts = ["waldo-bench", "bench", "--methods", ",".join(methods), "--dataset", str(args.dataset), "--seed", str(args.seed)]
-    parts += [f"--weights={w}" for w in args.weights] + ([f"--per-decile={args.per_decile}"] if args.per_decile is not None else [])
-    command = " ".join(shlex.quote(p) for p in parts)
-    path = write_markdown(args.md, markdown_table(results, command, args.dataset, commit))
-    print(f"\nwritten to {path}")
-    if args.out is not None:
-        import dataclasses
-
-        args.out.write_text(json.dumps([dataclasses.asdict(r) for r in results], indent=2))
-    return 0
+        module.add_arguments(bench)
+        bench.set_defaults(handler=module.run)
