@@ -1,8 +1,9 @@
 # ruff: noqa: ANN001, ANN202, ANN201, E402 - a one-off probe (docs/design-decisions.md), kept to be rerun
+# mypy: disable-error-code="method-assign"
 """Where the estimator's time goes: per-stage medians (the pipeline's own ``timings_s``) and, inside
 the prior, FPFH / RANSAC / ICP, over the first N images per decile of a dataset.
 
-    python scripts/probes/latency_probe.py runs/eval_unseen waldo 3 [pipeline.key=value ...]
+    python -m benchmarks.probes.latency_probe runs/eval_unseen waldo 3 [pipeline.key=value ...]
 """
 import os
 import statistics
@@ -23,7 +24,7 @@ from waldo.pipeline import WaldoEstimator  # noqa: E402
 
 dataset_dir, method, per_decile = sys.argv[1], sys.argv[2], int(sys.argv[3])
 overrides = sys.argv[4:]
-torch.set_num_threads(2)  # as waldo-bench bench
+torch.set_num_threads(2)  # as waldo-bench bench estimator
 cfg = preset(method).replace(**{k: yaml.safe_load(v) for k, _, v in (item.partition("=") for item in overrides)})
 est = WaldoEstimator(cfg, seed=0)
 

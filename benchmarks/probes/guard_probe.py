@@ -1,4 +1,5 @@
 # ruff: noqa: E402, ANN001, ANN202, B023 - a probe (docs/design-decisions.md), kept to be rerun
+# mypy: disable-error-code="method-assign"
 """Probe: which pose the refinement guard should keep. For every occlusion target of a dataset the
 estimator runs once (guard on, as the presets); its K coarse hypotheses and their K dense
 refinements are recorded with the observed cloud and the model cloud, and each of the 2K candidate
@@ -7,8 +8,8 @@ candidates are then compared offline: the guard as shipped (arg-max of Eq. 3 ove
 an oracle, and criteria that could replace Eq. 3. It runs the presets with one coarse pass and plain
 Eq. 3 (the candidates before the second pass); --prior-free adds the second, prior-free pass by hand.
 
-    python scripts/probes/guard_probe.py DATASET PER_DECILE OUT.pkl PRESET[=WEIGHTS] [...] [section.field=value ...]
-    python scripts/probes/guard_probe.py --report OUT.pkl [...]
+    python -m benchmarks.probes.guard_probe DATASET PER_DECILE OUT.pkl PRESET[=WEIGHTS] [...] [section.field=value ...]
+    python -m benchmarks.probes.guard_probe --report OUT.pkl [...]
 """
 import os
 import pickle
@@ -25,6 +26,7 @@ from scipy.spatial import cKDTree
 
 import waldo.pipeline as pipeline_mod
 import waldo.prior as prior_mod
+import waldo.verification as verification_mod
 from sim_scenes.bop import BopDataset
 from sim_scenes.mesh_render import MeshRenderer
 from tasks.evaluation.estimate import estimate_dataset, images_per_decile
@@ -45,14 +47,16 @@ def collect(dataset_dir: str, per_decile: int, method: str, weights: str | None,
     cfg = preset(method).replace(**{**base, **overrides})
     est = WaldoEstimator(cfg, weights=weights, seed=0)
     calls: list[tuple] = []
-    real_eq3 = pipeline_mod.eq3_scores
+    # the pipeline's fit score is waldo.verification.PoseFit (plain Eq. 3 here: fit_score "eq3")
+    real_fit = verification_mod.PoseFit.__call__
 
-    def recording_eq3(R, t, pts_o, pts_m, fg_o=None, tree=None):
-        scores = real_eq3(R, t, pts_o, pts_m, fg_o=fg_o, tree=tree)
-        calls.append((R.double().numpy().copy(), t.double().numpy().copy(), pts_o.numpy().copy(), scores.double().numpy().copy()))
+    def recording_fit(self, R, t, consistency=None):
+        scores = real_fit(self, R, t, consistency)
+        calls.append((R.double().cpu().numpy().copy(), t.double().cpu().numpy().copy(),
+                      self.obs_points.double().cpu().numpy().copy(), scores.double().numpy().copy()))
         return scores
 
-    pipeline_mod.eq3_scores = recording_eq3
+    verification_mod.PoseFit.__call__ = recording_fit
     prior_runs: list[np.ndarray] = []
     real_icp = prior_mod.point_to_plane_icp
 
@@ -107,7 +111,7 @@ def collect(dataset_dir: str, per_decile: int, method: str, weights: str | None,
     est.estimate = estimate
     ds = BopDataset(dataset_dir)
     estimate_dataset(ds, est, targets="occlusion", only_images=images_per_decile(ds, per_decile), progress=True, desc=method)
-    pipeline_mod.eq3_scores = real_eq3
+    verification_mod.PoseFit.__call__ = real_fit
     prior_mod.point_to_plane_icp = real_icp
     # BOP correctness of every candidate pose
     models: dict[int, ScoringModel] = {}
