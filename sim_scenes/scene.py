@@ -903,7 +903,7 @@ class SceneGenerator:
             placed.append(p.name)
         T_target = physics.pose(target)
         to_cam = eye[:2] - T_target[:2, 3]
-        u = to_cam / max(np.linalg.norm(to_cam), 1e-9)
+        u = to_cam / max(float(np.linalg.norm(to_cam)), 1e-9)
         w = np.array([-u[1], u[0]])
         half = 0.5 * np.array(config.table_size_xy_m)
         r_target = _footprint_radius(_collision_points(self.library.get(target)), T_target[:3, :3])

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 import tasks.cli.bench
-from benchmarks import BENCHMARKS
+from bench import BENCHMARKS
 from tasks.cli import COMMANDS, main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -135,7 +135,7 @@ def test_subcommand_help_runs(command, capsys):
 
 #: Files whose benchmark commands must run as written (docs/CHANGELOG.md tells history).
 BENCH_DOCS = ("README.md", "CONTRIBUTING.md", "docs/*.md", "results/*.md", "results/*/*.md", "waldo/*.md",
-              "waldo/*/*.md", "benchmarks/*.md", "benchmarks/*/*.md", "scripts/*.sh")
+              "waldo/*/*.md", "bench/*.md", "bench/*/*.md", "scripts/*.sh")
 #: A benchmark command (``$wb`` is scripts/results.sh's name for the venv's waldo-bench), up to a comment.
 BENCH_COMMAND = re.compile(r"(?:waldo-bench|\$wb) bench\b([^`#\n]*)")
 #: A placeholder such as ``DIR`` or ``N``: parsed as a value that every option takes.
@@ -188,14 +188,14 @@ def test_every_documented_benchmark_module_exists():
     modules = set()
     for pattern in BENCH_DOCS:
         for path in ROOT.glob(pattern):
-            modules.update(re.findall(r"python3? -m (benchmarks(?:\.[a-z_]+)*)\b(?!\.[A-Z])", path.read_text()))
-    assert modules, "no python -m benchmarks... command found"
+            modules.update(re.findall(r"python3? -m (bench(?:\.[a-z_]+)*)\b(?!\.[A-Z])", path.read_text()))
+    assert modules, "no python -m bench... command found"
     assert sorted(m for m in modules if importlib.util.find_spec(m) is None) == []
 
 
 def test_bench_runs_from_outside_the_repository(tmp_path):
-    """The installed ``waldo-bench`` script finds this project's benchmarks, not another
-    distribution's top-level ``benchmarks`` (dash, an open3d dependency, ships one)."""
+    """The installed ``waldo-bench`` script finds this project's ``bench`` package from any folder
+    (dash, an open3d dependency, ships a top-level ``benchmarks`` package: the name ours avoids)."""
     code = "import sys; from tasks.cli import main; sys.exit(main(['bench', 'scoring', '--help']))"
     run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr

@@ -18,7 +18,7 @@ logger = logging.getLogger(__name__)
 
 #: Default target pool: built-in objects with an executable oracle grasp in at least half of their
 #: rest poses and >= 90 % oracle success there (10 fully visible single-object episodes each,
-#: ``python -m benchmarks.envs --oracle``). The others are too wide for the 85 mm opening in
+#: ``python -m bench.envs --oracle``). The others are too wide for the 85 mm opening in
 #: most stable poses (master chef can, cracker / sugar / pudding / macaroni boxes, wood block,
 #: mustard and bleach bottles, tuna and potted-meat cans, black bowl), too heavy for their only
 #: narrow part (frying pan: every grasp has too long a lever arm), or slip out (pitcher handle,

@@ -62,7 +62,7 @@ logger = logging.getLogger(__name__)
 _CACHE_SIZE = 64
 #: Largest gravity torque about the contacts (N m) a 2F-85 grasp holds in simulation: set
 #: between the power drill held near its centre (~0.4 N m, lifts) and the frying pan held at
-#: its handle (~1 N m, swings out), measured with ``python -m benchmarks.envs --oracle``.
+#: its handle (~1 N m, swings out), measured with ``python -m bench.envs --oracle``.
 MAX_GRAVITY_TORQUE_NM = 0.6
 _CACHE: OrderedDict[tuple[str, GraspParams], GraspCandidates] = OrderedDict()
 

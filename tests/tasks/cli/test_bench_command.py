@@ -2,7 +2,7 @@
 
 import pytest
 
-from benchmarks import BENCHMARKS
+from bench import BENCHMARKS
 from tasks.cli import main
 
 

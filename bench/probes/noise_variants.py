@@ -1,15 +1,12 @@
 # ruff: noqa: ANN204 - diagnostic plugins (docs/design-decisions.md), kept to be rerun
 """waldo variants for the sensor-noise probe, loaded as sweep plugins
-(``benchmarks.probes.noise_variants:WaldoEq3``, run from the repository root): the depth check off,
+(``bench.probes.noise_variants:WaldoEq3``, run from the repository root): the depth check off,
 or at three times its tolerance. Not methods the project ships; each patches nothing outside its
 own worker process.
 
-    PYTHONPATH=. waldo-bench sweep --methods waldo,benchmarks.probes.noise_variants:WaldoEq3 --deciles all \\
+    waldo-bench sweep --methods waldo,bench.probes.noise_variants:WaldoEq3 --deciles all \\
         --per-decile 3 --depth-noise 0,0.5 --no-pick --no-rerun --workers 1 --out runs/noise12/a
-    PYTHONPATH=. waldo-bench sweep --methods benchmarks.probes.noise_variants:WaldoTol3 (the same flags) --out runs/noise12/b
-
-``PYTHONPATH=.`` makes the sweep's workers import this ``benchmarks`` package rather than the
-top-level ``benchmarks`` that dash (an open3d dependency) installs.
+    waldo-bench sweep --methods bench.probes.noise_variants:WaldoTol3 (the same flags) --out runs/noise12/b
 """
 import waldo.pipeline as pipeline
 from waldo.config import preset

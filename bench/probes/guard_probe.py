@@ -8,8 +8,8 @@ candidates are then compared offline: the guard as shipped (arg-max of Eq. 3 ove
 an oracle, and criteria that could replace Eq. 3. It runs the presets with one coarse pass and plain
 Eq. 3 (the candidates before the second pass); --prior-free adds the second, prior-free pass by hand.
 
-    python -m benchmarks.probes.guard_probe DATASET PER_DECILE OUT.pkl PRESET[=WEIGHTS] [...] [section.field=value ...]
-    python -m benchmarks.probes.guard_probe --report OUT.pkl [...]
+    python -m bench.probes.guard_probe DATASET PER_DECILE OUT.pkl PRESET[=WEIGHTS] [...] [section.field=value ...]
+    python -m bench.probes.guard_probe --report OUT.pkl [...]
 """
 import os
 import pickle

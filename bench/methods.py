@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from atomic_files import write_text_atomic
-from benchmarks.options import add_estimator_options, check_threads
+from bench.options import add_estimator_options, check_threads
 
 __all__ = ["MethodResult", "run_method_benchmark", "format_table", "markdown_table", "write_markdown", "add_arguments", "run"]
 
@@ -232,6 +232,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    from benchmarks.options import run_as_script
+    from bench.options import run_as_script
 
     run_as_script("methods")

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from tqdm import tqdm
 
-from benchmarks.options import add_estimator_options, check_threads
+from bench.options import add_estimator_options, check_threads
 
 if TYPE_CHECKING:
     import trimesh
@@ -231,6 +231,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    from benchmarks.options import run_as_script
+    from bench.options import run_as_script
 
     run_as_script("estimator")

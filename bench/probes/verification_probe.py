@@ -1,13 +1,13 @@
 # ruff: noqa: E402, ANN001, ANN202, ANN201 - a probe (docs/design-decisions.md), kept to be rerun
 """Probe: which score should pick the final pose among every candidate the estimator produces.
-Reads ``benchmarks.probes.guard_probe --prior-free`` pickles (both coarse passes' coarse and refined hypotheses, the
+Reads ``bench.probes.guard_probe --prior-free`` pickles (both coarse passes' coarse and refined hypotheses, the
 prior's RANSAC runs, each with its BOP correctness) and re-scores every candidate offline with the
 observation's depth map and visible mask (read back from the dataset): Eq. 3, depth consistency
 (waldo.verification) at several tolerances and powers, the observed points' inlier share and the
 visible mask's coverage by the posed model. Model normals are taken from the nearest mesh face
 (via a dense surface sample; the pipeline's come from the templates), so consistencies differ slightly from the pipeline's.
 
-    python -m benchmarks.probes.verification_probe PICKLE=DATASET [...]
+    python -m bench.probes.verification_probe PICKLE=DATASET [...]
 """
 import os
 import sys
@@ -21,7 +21,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from benchmarks.probes.guard_probe import _nn, uar_by_rule
+from bench.probes.guard_probe import _nn, uar_by_rule
 from sim_scenes.bop import BopDataset
 from tasks.evaluation.splits import warn_if_test_targets
 from tasks.scoring.recall import visibility_decile

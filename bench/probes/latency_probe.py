@@ -3,7 +3,7 @@
 """Where the estimator's time goes: per-stage medians (the pipeline's own ``timings_s``) and, inside
 the prior, FPFH / RANSAC / ICP, over the first N images per decile of a dataset.
 
-    python -m benchmarks.probes.latency_probe runs/eval_unseen waldo 3 [pipeline.key=value ...]
+    python -m bench.probes.latency_probe runs/eval_unseen waldo 3 [pipeline.key=value ...]
 """
 import os
 import statistics

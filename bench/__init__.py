@@ -2,7 +2,7 @@
 
 Each module in ``BENCHMARKS`` exposes ``add_arguments(parser)`` (its options, next to its code)
 and ``run(args) -> int``; ``tasks.cli.bench`` registers one subcommand per module, and each module
-also runs as ``python -m benchmarks.NAME`` through the same parser (``benchmarks.options``). Module-level
+also runs as ``python -m bench.NAME`` through the same parser (``bench.options``). Module-level
 imports stay light (no torch, trimesh, scipy or mujoco) so ``waldo-bench --help`` stays fast; the
 heavy ones happen inside the functions that need them.
 """

@@ -70,6 +70,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    from benchmarks.options import run_as_script
+    from bench.options import run_as_script
 
     run_as_script("detect")

@@ -1,5 +1,5 @@
 """Options shared by the benchmarks that time estimators (``estimator`` and ``methods``), and the
-``python -m benchmarks.NAME`` entry every benchmark module keeps."""
+``python -m bench.NAME`` entry every benchmark module keeps."""
 
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ def check_threads(threads: int) -> None:
 
 
 def run_as_script(name: str) -> NoReturn:
-    """``python -m benchmarks.NAME [options]``: exactly ``waldo-bench bench NAME [options]`` (the same
+    """``python -m bench.NAME [options]``: exactly ``waldo-bench bench NAME [options]`` (the same
     parser, environment defaults and error handling), so older notes that run the module still work."""
     from tasks.cli import main
 

@@ -10,7 +10,7 @@ ground truth. Variants differ only in the observed normals:
 - ``pca-all``: every stage reads the PCA normals;
 - ``fpfh-icp``: the classical baseline, for scale.
 
-    python -m benchmarks.probes.depth_noise_probe DATASET PER_DECILE LEVEL VARIANT[,VARIANT...] OUT.json
+    python -m bench.probes.depth_noise_probe DATASET PER_DECILE LEVEL VARIANT[,VARIANT...] OUT.json
 """
 import dataclasses
 import json
