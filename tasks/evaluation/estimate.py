@@ -248,11 +248,13 @@ def images_per_decile(dataset: Any, per_decile: int | None) -> set[tuple[int, in
     """
     if per_decile is None:
         return None
+    from tasks.scoring.recall import visibility_decile
+
     chosen: dict[int, list[tuple[int, int]]] = defaultdict(list)
     for scene_id in dataset.scene_ids():
         for im_id in dataset.image_ids(scene_id):
             band = dataset.image_meta(scene_id, im_id).get("requested_visibility") or [0.0, 1.0]
-            decile = min(int(round(float(band[0]) * 10)), 9)
+            decile = visibility_decile(band[0])  # the band's lower edge opens its decile
             if len(chosen[decile]) < per_decile:
                 chosen[decile].append((scene_id, im_id))
     return {key for keys in chosen.values() for key in keys}

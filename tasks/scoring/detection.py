@@ -9,10 +9,11 @@ Metrics (WALDO paper, Experiments / Metrics; COCO: Lin et al. 2014):
   detections per image and object, area range "all", averaged over object ids (COCO
   categories) that have ground truth, over all ground truths.
 * ``apd[d]`` / ``ard[d]``: the same computed within visibility decile ``d``, where a ground
-  truth's decile is ``min(floor(visib_fract * 10), 9)`` (so 0.1 falls in the second decile and
-  1.0 in the last). Ground truths outside the decile are *ignored*, exactly as COCO ignores
-  ground truths outside an area range: a detection matched to one of them is neither a true
-  nor a false positive. ``None`` where a decile holds no ground truth.
+  truth's decile is ``tasks.scoring.visibility_decile(visib_fract)``, the pose side's UAR rule
+  (``min(floor(visib_fract * 10), 9)``, so 0.1 falls in the second decile and 1.0 in the last).
+  Ground truths outside the decile are *ignored*, exactly as COCO ignores ground truths outside
+  an area range: a detection matched to one of them is neither a true nor a false positive.
+  ``None`` where a decile holds no ground truth.
 * ``mapd`` / ``mard``: mean of ``apd`` / ``ard`` over the non-empty deciles.
 
 Where an unmatched detection counts (it has no visibility of its own). At each IoU threshold a
@@ -59,15 +60,13 @@ from tqdm import tqdm
 
 from sim_scenes.types import InstanceGT
 from tasks.errors import ResultsFormatError, TasksError
-from tasks.scoring.recall import visibility_decile
+from tasks.scoring.recall import N_DECILES, visibility_decile
 
 __all__ = [
-    "NUM_DECILES",
     "Detection",
     "DetectionDataset",
     "check_detections_dataset",
     "dataset_fingerprint",
-    "decile_index",
     "encode_mask_rle",
     "parse_detections",
     "read_detections",
@@ -78,7 +77,6 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-NUM_DECILES = 10
 _IOU_TYPES = ("bbox", "segm")
 _AREA_ALL = [0.0, 1e5**2]  # COCO's "all" area range
 UNMATCHED_RULE = (
@@ -128,15 +126,6 @@ class DetectionDataset(Protocol):
     def image_ids(self, scene_id: int) -> list[int]: ...
 
     def gt(self, scene_id: int, im_id: int) -> list[InstanceGT]: ...
-
-
-def decile_index(visib_fract: float) -> int:
-    """Visibility decile 0..9 of a ground truth: ``min(floor(visib_fract * 10), 9)``.
-
-    The same rule as the pose side's UAR (``tasks.scoring.recall.visibility_decile``, used here so
-    both metrics bin identically); raises ``TasksError`` outside [0, 1].
-    """
-    return visibility_decile(visib_fract)
 
 
 def encode_mask_rle(mask: np.ndarray) -> dict[str, Any]:
@@ -433,7 +422,7 @@ def score_detections_from_gt(
     coco_image_id = {key: i + 1 for i, key in enumerate(image_keys)}
     image_size: dict[tuple[int, int], tuple[int, int]] = {}
     gt_anns: list[dict[str, Any]] = []
-    decile_counts = [0] * NUM_DECILES
+    decile_counts = [0] * N_DECILES
     seen_obj_ids: set[int] = set()
     for key in tqdm(image_keys, desc="detection gt", unit="img", disable=not progress, leave=False):
         for gt in gt_by_image[key]:
@@ -441,7 +430,7 @@ def score_detections_from_gt(
             if gt.px_count_visib <= 0 or not np.any(gt.mask_visib):
                 continue  # nothing visible: undetectable by definition
             image_size[key] = (int(gt.mask_visib.shape[0]), int(gt.mask_visib.shape[1]))
-            decile = decile_index(float(gt.visib_fract))
+            decile = visibility_decile(gt.visib_fract)  # the pose side's UAR rule: both metrics bin alike
             decile_counts[decile] += 1
             rle = encode_mask_rle(gt.mask_visib)
             box = _gt_box(gt, bbox_source)
@@ -531,9 +520,9 @@ def score_detections_from_gt(
         else:
             ap, ar = None, None
         bar.update(1)
-        apd: list[float | None] = [None] * NUM_DECILES
-        ard: list[float | None] = [None] * NUM_DECILES
-        for decile in range(NUM_DECILES):
+        apd: list[float | None] = [None] * N_DECILES
+        ard: list[float | None] = [None] * N_DECILES
+        for decile in range(N_DECILES):
             if decile_counts[decile] == 0:
                 continue
             apd[decile], ard[decile] = _run_eval(
@@ -555,8 +544,8 @@ def score_detections_from_gt(
     return {
         "primary": primary,
         **{k: chosen.get(k) for k in ("ap", "ar", "mapd", "mard")},
-        "apd": chosen.get("apd", [None] * NUM_DECILES),
-        "ard": chosen.get("ard", [None] * NUM_DECILES),
+        "apd": chosen.get("apd", [None] * N_DECILES),
+        "ard": chosen.get("ard", [None] * N_DECILES),
         "gt_count_per_decile": decile_counts,
         "bbox": results["bbox"],
         "segm": results["segm"],

@@ -83,7 +83,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 N_DECILES = 10
-_DECILE_EPS = 1e-9
+_DECILE_EPS = 1e-9  # far below a pixel's share of any image, far above float rounding at the edges
 _BEHIND_CAMERA_MM = 1.0  # a projected point closer than this makes the bbox the whole image
 
 
@@ -119,7 +119,13 @@ def _preset(preset: str | ScoringPreset) -> ScoringPreset:
 
 
 def visibility_decile(visib_fract: float) -> int:
-    """Decile index 0..9 of a visible fraction: ``min(floor(v * 10), 9)`` (0.1 -> 1, 1.0 -> 9)."""
+    """Decile index 0..9 of a visible fraction: ``min(floor(v * 10), 9)`` (0.1 -> 1, 1.0 -> 9).
+
+    The one decile rule of the project: UAR here, mAPD / mARD (``tasks.scoring.detection``), a
+    sweep record's ``achieved_decile`` and its summaries, and ``images_per_decile``. ``_DECILE_EPS``
+    puts a fraction that float rounding left just below an edge (``1 - 0.9``) into the decile the
+    edge opens; raises ``TasksError`` outside [0, 1] or for NaN.
+    """
     v = float(visib_fract)
     if not (math.isfinite(v) and 0.0 <= v <= 1.0 + 1e-6):
         raise TasksError(

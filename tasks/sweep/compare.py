@@ -28,8 +28,16 @@ import numpy as np
 from atomic_files import write_text_atomic
 from tasks.errors import TasksError
 from tasks.sweep.config import N_DECILES, ORACLE
-from tasks.sweep.records import RecordStore, write_json_atomic
-from tasks.sweep.summary import base_levels, cell_of, factors_of, method_summary, paired_difference
+from tasks.sweep.records import RecordStore, SweepRecord, sweep_records, write_json_atomic
+from tasks.sweep.summary import (
+    achieved_decile,
+    base_levels,
+    cell_of,
+    factors_of,
+    is_target,
+    method_summary,
+    paired_difference,
+)
 
 __all__ = [
     "LOW_DECILES", "compare_methods", "load_base_records", "methods_markdown", "protocol_lines", "write_comparison",
@@ -39,38 +47,37 @@ __all__ = [
 LOW_DECILES = tuple(range(N_DECILES // 2))
 
 
-def load_base_records(folder: str | os.PathLike[str]) -> dict[str, list[dict[str, Any]]]:
+def load_base_records(folder: str | os.PathLike[str]) -> dict[str, list[SweepRecord]]:
     """A sweep folder's scored records of its base cell, by method (the oracle, scenes that could
     not be generated and fully hidden targets left out, as the sweep's summary does)."""
     path = Path(folder) / "records.jsonl"
     if not path.is_file():
         raise TasksError(f"{folder}: no records.jsonl; pass a folder written by `waldo-bench sweep --out {folder}`")
-    records = [r for r in RecordStore(path) if r.get("method") != ORACLE and r.get("status") != "no_scene"
-               and float(r.get("visib_fract", 1.0)) > 0.0]
+    records = [r for r in sweep_records(RecordStore(path)) if r.method != ORACLE and r.status != "no_scene" and is_target(r)]
     found: dict[str, set[Any]] = {}
     for r in records:
         for k, v in factors_of(r).items():
             found.setdefault(k, set()).add(v)
     base = cell_of(base_levels({k: sorted(v) for k, v in found.items()}))
-    out: dict[str, list[dict[str, Any]]] = {}
+    out: dict[str, list[SweepRecord]] = {}
     for r in records:
         if cell_of(factors_of(r)) == base:
-            out.setdefault(r["method"], []).append(r)
+            out.setdefault(r.method, []).append(r)
     return out
 
 
-def _instance_key(rec: Mapping[str, Any]) -> str:
+def _instance_key(rec: SweepRecord) -> str:
     """The record's key without its method: the scene and sensor cell it shares with the others."""
-    key, method = str(rec["key"]), str(rec["method"])
+    key, method = rec.key, rec.method
     return key[: -len(method) - 1] if key.endswith("/" + method) else key
 
 
-def _decile(rec: Mapping[str, Any]) -> int:
-    return int(rec["achieved_decile"])
+def _decile(rec: SweepRecord) -> int:
+    return achieved_decile(rec)
 
 
-def _median_latency(recs: Iterable[Mapping[str, Any]]) -> float | None:
-    totals = [r["timings_s"]["total"] for r in recs if (r.get("timings_s") or {}).get("total") is not None]
+def _median_latency(recs: Iterable[SweepRecord]) -> float | None:
+    totals = [t["total"] for t in (r.timings_s for r in recs) if t and t.get("total") is not None]
     return float(np.median(totals)) if totals else None
 
 
@@ -80,10 +87,10 @@ _STAGE_ORDER = ("preparation", "backbone", "prior", "coarse", "coarse_prior_free
 _NOT_STAGES = ("total", "model_preparation")
 
 
-def _stage_means(recs: Iterable[Mapping[str, Any]]) -> dict[str, float]:
+def _stage_means(recs: Iterable[SweepRecord]) -> dict[str, float]:
     """Mean seconds per instance in each timed stage (a stage an instance skipped counts 0), over
     the records with timings; model preparation (once per object) and the total are left out."""
-    timed = [r["timings_s"] for r in recs if (r.get("timings_s") or {}).get("total") is not None]
+    timed = [t for t in (r.timings_s for r in recs) if t and t.get("total") is not None]
     stages = sorted({k for t in timed for k in t if k not in _NOT_STAGES},
                     key=lambda k: (_STAGE_ORDER.index(k) if k in _STAGE_ORDER else len(_STAGE_ORDER), k))
     return {k: float(np.mean([t.get(k, 0.0) for t in timed])) for k in stages} if timed else {}
@@ -112,7 +119,7 @@ def compare_methods(
     intervals. A method missing from every folder raises ``TasksError`` naming the folders' methods."""
     if reference not in methods:
         raise TasksError(f"the reference method {reference!r} is not among --methods {list(methods)}; add it or pass --reference")
-    by_method: dict[str, list[tuple[str, dict[str, Any]]]] = {m: [] for m in methods}
+    by_method: dict[str, list[tuple[str, SweepRecord]]] = {m: [] for m in methods}
     configs = []
     for folder in folders:
         records = load_base_records(folder)
@@ -142,8 +149,8 @@ def compare_methods(
         pairs = [(ref[(f, _instance_key(r))], r) for f, r in by_method[m] if (f, _instance_key(r)) in ref]
         paired = {}
         for name, sel in (("all", pairs), ("low5", [p for p in pairs if _decile(p[0]) in LOW_DECILES])):
-            diff = paired_difference([float(a.get("correctness") or 0.0) for a, _ in sel],
-                                     [float(b.get("correctness") or 0.0) for _, b in sel],
+            diff = paired_difference([float(a.correctness or 0.0) for a, _ in sel],
+                                     [float(b.correctness or 0.0) for _, b in sel],
                                      [_decile(a) for a, _ in sel], seed=seed)
             paired[name] = {**diff, "verdict": _verdict(diff)}
         latency = rows[m]["median_latency_s"]

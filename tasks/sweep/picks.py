@@ -23,7 +23,7 @@ from tasks.errors import TasksError
 from tasks.sweep.compare import _instance_key, load_base_records
 from tasks.sweep.config import N_DECILES
 from tasks.sweep.records import write_json_atomic
-from tasks.sweep.summary import paired_difference
+from tasks.sweep.summary import achieved_decile, paired_difference
 
 __all__ = ["compare_picks", "picks_markdown", "write_picks"]
 
@@ -69,14 +69,14 @@ def compare_picks(folders: Sequence[str | os.PathLike[str]], seed: int = 0) -> d
     for p, c in zip(paths[1:], configs[1:], strict=True):
         other = load_base_records(p)
         for method, recs in base.items():
-            mine = {_instance_key(r): r for r in recs if r.get("pick") is not None}
-            theirs = {_instance_key(r): r for r in other.get(method, []) if r.get("pick") is not None}
+            mine = {_instance_key(r): (achieved_decile(r), r.pick) for r in recs if r.pick is not None}
+            theirs = {_instance_key(r): r.pick for r in other.get(method, []) if r.pick is not None}
             keys = sorted(mine.keys() & theirs.keys())
             if not keys:
                 continue
             diff = paired_difference(
-                [float(theirs[k]["pick"]["success"]) for k in keys], [float(mine[k]["pick"]["success"]) for k in keys],
-                [int(mine[k]["achieved_decile"]) for k in keys], seed=seed,
+                [float(theirs[k]["success"]) for k in keys], [float(mine[k][1]["success"]) for k in keys],
+                [mine[k][0] for k in keys], seed=seed,
             )
             differences.append({"method": method, "planner": _planner(c), "against": _planner(configs[0]), **diff})
     return {"folders": [str(p) for p in paths], "rows": rows, "oracle_pick": oracle, "differences": differences,

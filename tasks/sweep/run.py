@@ -30,7 +30,7 @@ from tasks.errors import TasksError
 from tasks.sweep.config import ORACLE, SweepConfig
 from tasks.sweep.executors import capped_workers, make_executor
 from tasks.sweep.plan import default_pool, plan_instances, sensor_cells, sweep_library, work_items
-from tasks.sweep.records import RecordStore, write_json_atomic
+from tasks.sweep.records import RecordStore, sweep_records, write_json_atomic
 from tasks.sweep.summary import summarize_records
 from tasks.sweep.warmup import warm_object_caches
 from tasks.sweep.worker import WORKER_MEMORY_GB, InstanceRunner, grasp_planner
@@ -158,17 +158,17 @@ def _set_aside_rescored(store: RecordStore, library: Any, out: Path) -> None:
     digests = {}
     stale: dict[str, str] = {}
     legacy = 0
-    for record in store:
-        if record.get("R") is None or "obj_id" not in record:
+    for record in sweep_records(store):
+        if record.R is None or record.obj_id is None:
             continue
-        if "symmetries_digest" not in record:
+        if record.symmetries_digest is None:
             legacy += 1
             continue
-        obj_id = int(record["obj_id"])
+        obj_id = int(record.obj_id)
         if obj_id not in digests:
             digests[obj_id] = symmetries_digest(library.get(obj_id).model_info)
-        if record["symmetries_digest"] != digests[obj_id]:
-            stale[record["key"]] = str(record.get("obj_name", obj_id))
+        if record.symmetries_digest != digests[obj_id]:
+            stale[record.key] = str(record.obj_name or obj_id)
     if stale:
         moved = store.set_aside(set(stale), out / "records.rescored.jsonl")
         logger.warning(
@@ -254,7 +254,7 @@ def _run_locked(config: SweepConfig, out: Path, library: Any, pool: list[str], p
         with make_executor(config.executor, factory, workers, config.ray_address) as executor:
             for item, (records, logs) in executor.run(items):
                 for rec in records:
-                    store.add(rec)
+                    store.add(rec.to_dict())
                 if recorder is not None:
                     by_cell = dict(logs)
                     for c in logged_cells(item):
@@ -266,7 +266,7 @@ def _run_locked(config: SweepConfig, out: Path, library: Any, pool: list[str], p
         if recorder is not None:
             recorder_close(recorder, out, store, folder_config)
 
-    summary = summarize_records(store, _wanted(folder_config), folder_config.levels())
+    summary = summarize_records(sweep_records(store), _wanted(folder_config), folder_config.levels())
     summary["config"] = folder_config.to_dict()
     write_json_atomic(out / "summary.json", summary)
     (out / "results.md").write_text(markdown_report(summary), encoding="utf-8")
@@ -281,7 +281,7 @@ def _wanted(config: SweepConfig) -> list[str]:
 def recorder_close(recorder: Any, out: Path, store: RecordStore, config: SweepConfig) -> None:
     """Add the per-decile bar charts, close the recording and compact it into place."""
     try:
-        summary = summarize_records(store, _wanted(config), config.levels())
+        summary = summarize_records(sweep_records(store), _wanted(config), config.levels())
         for method, m in summary["methods"].items():
             recorder.log_decile_scalars(method, [None if d is None else d["ar"] for d in m["per_decile"]], "ar")
             if m.get("pick"):

@@ -15,10 +15,13 @@ from typing import Any
 
 import numpy as np
 
+from tasks.errors import TasksError
 from tasks.sweep.config import DEFAULT_DISTRACTORS, FACTORS, N_DECILES, ORACLE
+from tasks.sweep.records import SweepRecord
 
 __all__ = [
-    "summarize_records", "paired_difference", "base_levels", "cell_of", "factors_of", "method_summary", "BOOTSTRAP_RESAMPLES",
+    "summarize_records", "paired_difference", "achieved_decile", "base_levels", "cell_of", "factors_of", "is_target",
+    "method_summary", "BOOTSTRAP_RESAMPLES",
 ]
 
 BOOTSTRAP_RESAMPLES = 2000
@@ -26,83 +29,99 @@ BOOTSTRAP_RESAMPLES = 2000
 _PREFERRED_BASE = {"distractors": DEFAULT_DISTRACTORS, "depth_noise": 0.0, "mask_noise": 0.0, "masks": "gt"}
 
 
-def _instance_score(rec: Mapping[str, Any], im_id: int) -> Any:
+def _instance_score(rec: SweepRecord, im_id: int) -> Any:
     """A ``tasks.scoring.InstanceScore`` rebuilt from a record's stored errors (misses are all-False)."""
     from tasks.scoring import InstanceScore
     from tasks.scoring.pose_errors import BOP_CORRECT_THRESHOLDS, VSD_TAUS
     from tasks.scoring.recall import correct_at_thresholds
 
     ths = BOP_CORRECT_THRESHOLDS
-    if rec.get("vsd_errors") is not None:
+    if rec.obj_id is None or rec.visib_fract is None:
+        raise TasksError(f"record {rec.key!r} has no scene (status {rec.status!r}): only a generated scene's records are scored")
+    if rec.vsd_errors is not None:
+        if rec.mssd_mm is None or rec.mspd_px is None or rec.diameter_mm is None or rec.width_px is None:
+            raise TasksError(f"record {rec.key!r} has VSD errors but lacks mssd_mm, mspd_px, diameter_mm or width")
         vsd, mssd, mspd = correct_at_thresholds(
-            np.asarray(rec["vsd_errors"]), rec["mssd_mm"], rec["mspd_px"], rec["diameter_mm"], int(rec["width"])
+            np.asarray(rec.vsd_errors), rec.mssd_mm, rec.mspd_px, rec.diameter_mm, int(rec.width_px)
         )
     else:
         vsd = np.zeros((len(VSD_TAUS), len(ths)), dtype=bool)
         mssd = np.zeros(len(ths), dtype=bool)
         mspd = np.zeros(len(ths), dtype=bool)
     return InstanceScore(
-        scene_id=-1 if rec.get("decile") is None else int(rec["decile"]),
+        scene_id=-1 if rec.decile is None else int(rec.decile),
         im_id=im_id,
         gt_id=0,
-        obj_id=int(rec["obj_id"]),
-        visib_fract=float(rec["visib_fract"]),
+        obj_id=int(rec.obj_id),
+        visib_fract=float(rec.visib_fract),
         vsd_correct=vsd,
         mssd_correct=mssd,
         mspd_correct=mspd,
-        has_estimate=rec.get("vsd_errors") is not None,
+        has_estimate=rec.vsd_errors is not None,
     )
 
 
-def _pick_summary(recs: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
-    picks = [r for r in recs if r.get("pick") is not None]
+def achieved_decile(rec: SweepRecord) -> int:
+    """The decile of a generated scene's achieved visibility: the one the worker stored, else (a
+    record written without it) ``tasks.scoring.visibility_decile`` of its visible fraction."""
+    if rec.achieved_decile is not None:
+        return int(rec.achieved_decile)
+    if rec.visib_fract is None:
+        raise TasksError(f"record {rec.key!r} has no scene (status {rec.status!r}), so no achieved visibility")
+    from tasks.scoring import visibility_decile
+
+    return visibility_decile(rec.visib_fract)
+
+
+def _pick_summary(recs: Sequence[SweepRecord]) -> dict[str, Any] | None:
+    picks = [(achieved_decile(r), r.pick) for r in recs if r.pick is not None]
     if not picks:
         return None
     per_decile: list[dict[str, Any] | None] = []
     for d in range(N_DECILES):
-        sel = [r for r in picks if r["achieved_decile"] == d]
+        sel = [p for decile, p in picks if decile == d]
         per_decile.append(
-            None if not sel else {"count": len(sel), "success_rate": float(np.mean([r["pick"]["success"] for r in sel]))}
+            None if not sel else {"count": len(sel), "success_rate": float(np.mean([p["success"] for p in sel]))}
         )
-    return {"count": len(picks), "success_rate": float(np.mean([r["pick"]["success"] for r in picks])), "per_decile": per_decile}
+    return {"count": len(picks), "success_rate": float(np.mean([p["success"] for _, p in picks])), "per_decile": per_decile}
 
 
-def _detection_summary(recs: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+def _detection_summary(recs: Sequence[SweepRecord]) -> dict[str, Any] | None:
     """Detector masks: recall (a detection with mask IoU >= 0.5 against the visible mask) overall
     and per achieved decile, and how many targets had no detection at all (None: GT masks)."""
-    det = [r for r in recs if r.get("detection") is not None]
+    det = [(achieved_decile(r), r.detection) for r in recs if r.detection is not None]
     if not det:
         return None
 
-    def hit(r: Mapping[str, Any]) -> bool:
-        return (r["detection"].get("iou") or 0.0) >= 0.5
+    def hit(found: Mapping[str, Any]) -> bool:
+        return (found.get("iou") or 0.0) >= 0.5
 
     per_decile: list[dict[str, Any] | None] = []
     for d in range(N_DECILES):
-        sel = [r for r in det if r["achieved_decile"] == d]
-        per_decile.append(None if not sel else {"count": len(sel), "recall_iou50": float(np.mean([hit(r) for r in sel]))})
+        sel = [found for decile, found in det if decile == d]
+        per_decile.append(None if not sel else {"count": len(sel), "recall_iou50": float(np.mean([hit(f) for f in sel]))})
     return {
         "count": len(det),
-        "recall_iou50": float(np.mean([hit(r) for r in det])),
-        "not_detected": sum(r["detection"].get("score") is None for r in det),
-        "median_iou": float(np.median([r["detection"].get("iou") or 0.0 for r in det])),
+        "recall_iou50": float(np.mean([hit(f) for _, f in det])),
+        "not_detected": sum(f.get("score") is None for _, f in det),
+        "median_iou": float(np.median([f.get("iou") or 0.0 for _, f in det])),
         "per_decile": per_decile,
     }
 
 
-def method_summary(recs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+def method_summary(recs: Sequence[SweepRecord]) -> dict[str, Any]:
     """One method's scores over ``recs``: AR / UAR (per-decile AR by achieved visibility), misses,
     picks, detections and latency (median / p90 of ``timings_s["total"]``)."""
     from tasks.scoring import summarize
 
-    recs = sorted(recs, key=lambda r: r["key"])
+    recs = sorted(recs, key=lambda r: r.key)
     scores = summarize([_instance_score(r, i) for i, r in enumerate(recs)], preset="uar",
-                       n_estimates=sum(r["status"] == "ok" for r in recs))
+                       n_estimates=sum(r.status == "ok" for r in recs))
     js = scores.to_json()
-    latencies = [r["timings_s"]["total"] for r in recs if (r.get("timings_s") or {}).get("total") is not None]
+    latencies = [t["total"] for t in (r.timings_s for r in recs) if t and t.get("total") is not None]
     return {
         "n_instances": len(recs),
-        "n_no_estimate": sum(r["status"] != "ok" for r in recs),
+        "n_no_estimate": sum(r.status != "ok" for r in recs),
         **{k: js[k] for k in ("ar", "ar_vsd", "ar_mssd", "ar_mspd", "uar", "uar_vsd", "uar_mssd", "uar_mspd")},
         "per_decile": [None if d["count"] == 0 else {k: d[k] for k in ("count", "ar", "ar_vsd", "ar_mssd", "ar_mspd")}
                        for d in js["per_decile"]],
@@ -113,9 +132,15 @@ def method_summary(recs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
-def factors_of(rec: Mapping[str, Any]) -> dict[str, Any]:
+def is_target(rec: SweepRecord) -> bool:
+    """Whether a generated scene's target counts under the UAR / BOP rules (a visible pixel); records
+    without a visible fraction count."""
+    return rec.visib_fract is None or float(rec.visib_fract) > 0.0
+
+
+def factors_of(rec: SweepRecord) -> dict[str, Any]:
     """A record's factors; records of versions before factors were exact-sensor, 3-distractor ones."""
-    f = rec.get("factors")
+    f = rec.factors
     if f is None:
         return dict(_PREFERRED_BASE)
     out = {k: f.get(k) for k in FACTORS}
@@ -156,35 +181,35 @@ def paired_difference(
 
 
 def summarize_records(
-    records: Iterable[Mapping[str, Any]], methods: Sequence[str], levels: Mapping[str, Sequence[Any]] | None = None
+    records: Iterable[SweepRecord], methods: Sequence[str], levels: Mapping[str, Sequence[Any]] | None = None
 ) -> dict[str, Any]:
-    """The sweep's summary (see the module docstring). ``levels``: the sweep's factor levels
-    (default: those found in the records)."""
+    """The sweep's summary (see the module docstring) of ``records`` (``tasks.sweep.records.sweep_records``
+    of a store). ``levels``: the sweep's factor levels (default: those found in the records)."""
     seen: set[tuple[Any, ...]] = set()
     skipped: set[str] = set()
     hidden: set[str] = set()
-    by_cell: dict[tuple[Any, ...], dict[str, list[Mapping[str, Any]]]] = {}
-    oracle: dict[int, list[Mapping[str, Any]]] = {}
+    by_cell: dict[tuple[Any, ...], dict[str, list[SweepRecord]]] = {}
+    oracle: dict[int, list[SweepRecord]] = {}
     found: dict[str, set[Any]] = {k: set() for k in FACTORS}
     for rec in records:
         f = factors_of(rec)
-        ident = (rec["instance_id"], cell_of(f), rec["method"])
+        ident = (rec.instance_id, cell_of(f), rec.method)
         if ident in seen:  # one record per (instance, cell, method), the first written
             continue
         seen.add(ident)
-        if rec.get("status") == "no_scene":
-            skipped.add(rec["instance_id"])
+        if rec.status == "no_scene":
+            skipped.add(rec.instance_id)
             continue
-        if float(rec.get("visib_fract", 1.0)) <= 0.0:  # not a target under the UAR / BOP rules
-            hidden.add(rec["instance_id"])
+        if not is_target(rec):
+            hidden.add(rec.instance_id)
             continue
-        if rec["method"] == ORACLE:
+        if rec.method == ORACLE:
             oracle.setdefault(int(f["distractors"]), []).append(rec)
             found["distractors"].add(f["distractors"])
             continue
         for k in FACTORS:
             found[k].add(f[k])
-        by_cell.setdefault(cell_of(f), {}).setdefault(rec["method"], []).append(rec)
+        by_cell.setdefault(cell_of(f), {}).setdefault(rec.method, []).append(rec)
     levels = {k: tuple(sorted(levels[k] if levels else found[k])) for k in FACTORS}
     base = base_levels(levels) if all(levels.values()) else dict(_PREFERRED_BASE)
     scored = [m for m in methods if m != ORACLE]
@@ -211,8 +236,8 @@ def summarize_records(
 
 
 def _factor_summary(
-    name: str, levels: Sequence[Any], base: Mapping[str, Any], by_cell: Mapping[tuple[Any, ...], Mapping[str, list]],
-    methods: Sequence[str], oracle: Mapping[int, list],
+    name: str, levels: Sequence[Any], base: Mapping[str, Any], by_cell: Mapping[tuple[Any, ...], Mapping[str, list[SweepRecord]]],
+    methods: Sequence[str], oracle: Mapping[int, list[SweepRecord]],
 ) -> dict[str, Any]:
     def cell_at(level: Any) -> tuple[Any, ...]:
         return cell_of({**base, name: level})
@@ -220,7 +245,7 @@ def _factor_summary(
     out: dict[str, Any] = {"levels": list(levels), "base_level": base[name], "methods": {}}
     for m in methods:
         per_level, grid, paired = [], [], []
-        base_recs = {r["instance_id"]: r for r in by_cell.get(cell_at(base[name]), {}).get(m, [])}
+        base_recs = {r.instance_id: r for r in by_cell.get(cell_at(base[name]), {}).get(m, [])}
         for level in levels:
             recs = by_cell.get(cell_at(level), {}).get(m, [])
             s = method_summary(recs) if recs else None
@@ -230,15 +255,15 @@ def _factor_summary(
                 "pick_success": None if s is None or not s["pick"] else s["pick"]["success_rate"],
             })
             grid.append([None if s is None or d is None else d["ar"] for d in (s["per_decile"] if s else [None] * N_DECILES)])
-            pairs = [(r, base_recs[r["instance_id"]]) for r in recs if r["instance_id"] in base_recs]
+            pairs = [(r, base_recs[r.instance_id]) for r in recs if r.instance_id in base_recs]
             # strata: the requested decile (the same at every level); natural sweeps: the base
             # level's achieved decile
-            strata = [b["decile"] if b.get("decile") is not None else b["achieved_decile"] for _, b in pairs]
-            diff = paired_difference([float(r.get("correctness") or 0.0) for r, _ in pairs],
-                                     [float(b.get("correctness") or 0.0) for _, b in pairs], strata)
-            if any(r.get("pick") is not None for r, _ in pairs):
-                diff["pick"] = paired_difference([float(bool((r.get("pick") or {}).get("success"))) for r, _ in pairs],
-                                                 [float(bool((b.get("pick") or {}).get("success"))) for _, b in pairs], strata)
+            strata = [b.decile if b.decile is not None else achieved_decile(b) for _, b in pairs]
+            diff = paired_difference([float(r.correctness or 0.0) for r, _ in pairs],
+                                     [float(b.correctness or 0.0) for _, b in pairs], strata)
+            if any(r.pick is not None for r, _ in pairs):
+                diff["pick"] = paired_difference([float(bool((r.pick or {}).get("success"))) for r, _ in pairs],
+                                                 [float(bool((b.pick or {}).get("success"))) for _, b in pairs], strata)
             paired.append({"level": level, **diff})
         out["methods"][m] = {"per_level": per_level, "decile_ar": grid, "paired_vs_base": paired}
     if name == "distractors" and oracle:

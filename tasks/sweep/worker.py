@@ -9,21 +9,22 @@ never on which worker ran it or what it ran before.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
-import math
 import signal
 import threading
 import time
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from tasks.errors import TasksError
 from tasks.evaluation.sensor import SensorFactors, apply_sensor
-from tasks.sweep.config import N_DECILES, ORACLE, SweepConfig
+from tasks.sweep.config import ORACLE, SweepConfig
 from tasks.sweep.plan import InstanceTask, WorkItem, factor_values, record_key, sweep_library
+from tasks.sweep.records import SweepRecord
 
 __all__ = ["InstanceRunner", "grasp_planner", "STILL_RUNNING_LOG_S", "WORKER_MEMORY_GB"]
 
@@ -38,6 +39,25 @@ WORKER_MEMORY_GB = 1.1
 
 
 _UNARMED_NOTED: list[bool] = []
+
+
+@dataclass(frozen=True)
+class _Estimate:
+    """A method's outcome on one sensed scene: the pose (None: a miss, with its status and reason),
+    the stage timings and the estimator's diagnostics for the recording."""
+
+    R: np.ndarray | None
+    t_mm: np.ndarray | None
+    score: float | None
+    status: str
+    reason: str
+    timings_s: dict[str, float] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def miss(cls, status: str, reason: str, timings_s: dict[str, float] | None = None,
+             extra: dict[str, Any] | None = None) -> _Estimate:
+        return cls(None, None, None, status, reason, timings_s or {}, extra or {})
 
 
 class EstimateTimeout(BaseException):
@@ -141,47 +161,43 @@ class InstanceRunner:
             seed=task.seed, options={"visibility": task.band, "object": task.target, "distractors": task.distractors}
         )
 
-    def run(self, item: WorkItem) -> tuple[list[dict[str, Any]], list[Any]]:
+    def run(self, item: WorkItem) -> tuple[list[SweepRecord], list[Any]]:
         """Every record of ``item`` (and its rerun log items, when the sweep records)."""
         from sim_scenes.errors import SimScenesError
+        from tasks.scoring import visibility_decile
 
         task = item.task
-        base: dict[str, Any] = {
-            "instance_id": task.instance_id,
-            "decile": task.decile,
-            "index": task.index,
-            "scene_seed": task.seed,
-            "requested_visibility": None if task.band is None else list(task.band),
-            "target": task.target,
-        }
+
+        def planned(method: str, cell: Any, status: str, reason: str, **scene: Any) -> SweepRecord:
+            cell = None if method == ORACLE else cell
+            return SweepRecord(
+                key=record_key(task, cell, method), instance_id=task.instance_id, method=method, decile=task.decile,
+                index=task.index, scene_seed=task.seed, requested_visibility=None if task.band is None else tuple(task.band),
+                target=task.target, factors=factor_values(task, cell), status=status, reason=reason, **scene,
+            )
+
         t0 = time.perf_counter()
         try:
             obs, info = self._reset(task)
         except (SimScenesError, TasksError) as exc:
             reason = f"scene could not be generated: {exc}"
-            return [
-                {**base, "key": record_key(task, None if m == ORACLE else cell, m), "method": m,
-                 "factors": factor_values(task, None if m == ORACLE else cell), "status": "no_scene", "reason": reason}
-                for cell, methods in item.cells for m in methods
-            ], []
+            return [planned(m, cell, "no_scene", reason) for cell, methods in item.cells for m in methods], []
         scene_s = time.perf_counter() - t0
         frame = self.env.frame
         target = frame.target
         obj_id = int(target.obj_id)
         scene_seed = int(info["scene_config"]["seed"])
-        base.update(
-            {
-                "obj_id": obj_id,
-                "obj_name": info["obj_name"],
-                "visib_fract": float(target.visib_fract),
-                "achieved_decile": min(int(math.floor(float(target.visib_fract) * N_DECILES)), N_DECILES - 1),
-                "width": int(frame.width),
-                "diameter_mm": float(self.library.get(obj_id).model_info.diameter_mm),
-                "scene_s": scene_s,
-            }
-        )
+        scene = {
+            "obj_id": obj_id,
+            "obj_name": info["obj_name"],
+            "visib_fract": float(target.visib_fract),
+            "achieved_decile": visibility_decile(target.visib_fract),
+            "width_px": int(frame.width),
+            "diameter_mm": float(self.library.get(obj_id).model_info.diameter_mm),
+            "scene_s": scene_s,
+        }
         model = self.object_model(obj_id)
-        records: list[dict[str, Any]] = []
+        records: list[SweepRecord] = []
         logs: list[Any] = []
         fresh = True  # the pick physics is as reset left it
         for cell, methods in item.cells:
@@ -195,35 +211,29 @@ class InstanceRunner:
             for method in methods:
                 oracle = method == ORACLE
                 if oracle:
-                    R, t, score, status, reason, timings, est_extra = target.R_cam_obj, target.t_cam_obj_mm, 1.0, "ok", "", {}, {}
+                    est = _Estimate(target.R_cam_obj, target.t_cam_obj_mm, 1.0, "ok", "")
                 elif detection is not None and sensed["mask"] is None:
-                    R, t, score, status, reason, timings, est_extra = (
-                        None, None, None, "not_detected", "the detector found no instance of the target's object", {}, {})
+                    est = _Estimate.miss("not_detected", "the detector found no instance of the target's object")
                 else:
-                    key = record_key(task, cell, method)
-                    R, t, score, status, reason, timings, est_extra = self._estimate(method, sensed, model, obj_id, key)
-                rec = {**base, "key": record_key(task, None if oracle else cell, method), "method": method,
-                       "factors": factor_values(task, None if oracle else cell), "status": status, "reason": reason,
-                       "timings_s": timings}
+                    est = self._estimate(method, sensed, model, obj_id, record_key(task, cell, method))
+                timings = est.timings_s
+                detected = None
                 if detection is not None and not oracle:
-                    rec["detection"] = {k: v for k, v in detection.items() if k != "detect_s"}
-                    rec["timings_s"] = {**timings, "detect": detection["detect_s"]}
-                if R is not None:
-                    rec.update(self._score(R, t, score, frame, obj_id))
-                else:
-                    rec.update({"R": None, "t_mm": None, "score": None, "correctness": 0.0})
+                    detected = {k: v for k, v in detection.items() if k != "detect_s"}
+                    timings = {**timings, "detect": detection["detect_s"]}
+                rec = planned(method, cell, est.status, est.reason, **scene, timings_s=timings, detection=detected,
+                              **(self._score(est, frame, obj_id) if est.R is not None else {"correctness": 0.0}))
                 path = None
                 self._grasp_action = None  # the grasp _execute ran, drawn in the recording
                 if self.config.pick:
                     if not fresh:
                         self.env.restart_episode()  # the same frame's physics, rebuilt: no new scene
-                    pick, path = self._pick(R, t, sensed, oracle)
+                    pick, path = self._pick(est.R, est.t_mm, sensed, oracle)
                     fresh = False
-                    rec["pick"] = pick
+                    rec = dataclasses.replace(rec, pick=pick)
                 records.append(rec)
                 if self.config.rerun and not oracle:
-                    cell_logs.append(self._log_item(task, cell, rec, frame, sensed, model, R, t, est_extra, path,
-                                                    self._grasp_action))
+                    cell_logs.append(self._log_item(task, cell, rec, frame, sensed, model, est, path, self._grasp_action))
             if cell_logs:
                 logs.append((cell, cell_logs))
         return records, logs
@@ -245,7 +255,7 @@ class InstanceRunner:
                 "score": None if det is None else float(det.score), "iou": match.iou,
                 "detections": len(detections), "detect_s": time.perf_counter() - t0}
 
-    def _estimate(self, method: str, obs: Mapping[str, Any], model: Any, obj_id: int, key: str) -> tuple:
+    def _estimate(self, method: str, obs: Mapping[str, Any], model: Any, obj_id: int, key: str) -> _Estimate:
         from waldo.errors import WaldoError
         from waldo.types import NoEstimate, Observation
 
@@ -266,13 +276,13 @@ class InstanceRunner:
             self.estimators[method] = build_estimator(method, self.config.weights.get(method), seed=self.config.seed)
             logger.warning("sweep: %s stopped after %.1f s (estimate_timeout %g s), recorded as a miss", key, wall, timeout_s)
             reason = f"timeout: the estimate took longer than estimate_timeout={timeout_s:g} s and was stopped"
-            return None, None, None, "timeout", reason, {"total": wall}, {}
+            return _Estimate.miss("timeout", reason, {"total": wall})
         except WaldoError as exc:
             result = NoEstimate(obj_id=obj_id, reason=f"{type(exc).__name__}: {exc}")
         except Exception as exc:  # noqa: BLE001 - one failing instance (e.g. a user's estimator) must not end the sweep
             logger.warning("%s raised on %s: %s: %s (recorded as a miss)", method, observation.obj_id, type(exc).__name__, exc)
             wall = time.perf_counter() - t0
-            return None, None, None, "estimator_error", f"{type(exc).__name__}: {exc}", {"total": wall}, {}
+            return _Estimate.miss("estimator_error", f"{type(exc).__name__}: {exc}", {"total": wall})
         wall = time.perf_counter() - t0
         diag = getattr(estimator, "last_diagnostics", None)  # waldo.types.EstimateDiagnostics, if offered
         extra: dict[str, Any] = {}
@@ -291,7 +301,7 @@ class InstanceRunner:
             timings = {"total": wall, **(result.timings_s if isinstance(result, NoEstimate) else {})}
             if status == "invalid_estimate":
                 logger.warning("%s on %s: invalid estimate (%s), recorded as a miss", method, observation.obj_id, problem)
-            return None, None, None, status, problem, timings, extra
+            return _Estimate.miss(status, problem, timings, extra)
         best = result[0]
         score = float(best.score)
         extra.setdefault("hypotheses", [(e.R_cam_obj, e.t_cam_obj_mm) for e in result[1:]
@@ -301,19 +311,22 @@ class InstanceRunner:
         reason = scale_problem(best.t_cam_obj_mm, model.diameter_mm, observation.depth_m, observation.mask) or ""
         if reason:
             logger.warning("%s on %s: implausible translation: %s", method, observation.obj_id, reason)
-        return np.asarray(best.R_cam_obj), np.asarray(best.t_cam_obj_mm), score, "ok", reason, timings, extra
+        return _Estimate(np.asarray(best.R_cam_obj), np.asarray(best.t_cam_obj_mm), score, "ok", reason, timings, extra)
 
-    def _score(self, R: np.ndarray, t: np.ndarray, score: float, frame: Any, obj_id: int) -> dict[str, Any]:
+    def _score(self, est: _Estimate, frame: Any, obj_id: int) -> dict[str, Any]:
+        """The ``SweepRecord`` fields of a pose estimate: the pose and its BOP19 errors and recalls."""
         from tasks.scoring import pose_correctness, symmetries_digest
 
+        if est.R is None or est.t_mm is None or est.score is None:
+            raise TasksError(f"a miss ({est.status}) has no pose to score")  # run() scores poses only
         # scored against the exact rendered depth: the errors judge the pose, not the sensor
-        pc = pose_correctness(R, t, frame.target, self.scoring_model(obj_id), frame.K, frame.depth_m, self.renderer)
+        pc = pose_correctness(est.R, est.t_mm, frame.target, self.scoring_model(obj_id), frame.K, frame.depth_m, self.renderer)
         return {
             "symmetries_digest": symmetries_digest(self.library.get(obj_id).model_info),
-            "R": np.asarray(R, dtype=np.float64).reshape(9).tolist(),
-            "t_mm": np.asarray(t, dtype=np.float64).reshape(3).tolist(),
-            "score": float(score),
-            "vsd_errors": [float(v) for v in pc.vsd_errors],
+            "R": tuple(np.asarray(est.R, dtype=np.float64).reshape(9).tolist()),
+            "t_mm": tuple(np.asarray(est.t_mm, dtype=np.float64).reshape(3).tolist()),
+            "score": float(est.score),
+            "vsd_errors": tuple(float(v) for v in pc.vsd_errors),
             "mssd_mm": float(pc.mssd_mm),
             "mspd_px": float(pc.mspd_px),
             "ar_vsd": pc.ar_vsd,
@@ -392,19 +405,20 @@ class InstanceRunner:
         trajectory = info.get("gripper_path_world_m")
         return pick, None if trajectory is None else np.asarray(trajectory)
 
-    def _log_item(self, task: InstanceTask, cell: SensorFactors, rec: Mapping[str, Any], frame: Any,
-                  sensed: Mapping[str, Any], model: Any, R: Any, t: Any, extra: Mapping[str, Any],
+    def _log_item(self, task: InstanceTask, cell: SensorFactors, rec: SweepRecord, frame: Any,
+                  sensed: Mapping[str, Any], model: Any, est: _Estimate,
                   path: np.ndarray | None, grasp_action: Mapping[str, Any] | None = None) -> Any:
         from tasks.recording.scene import GraspPose, SceneObject, TableBox
         from tasks.recording.sweep import InstanceLog
 
         names = [self.library.get(int(inst.obj_id)).name for inst in frame.instances]
-        vsd = rec.get("vsd_errors")
-        metrics = {"correctness": rec.get("correctness"), "mssd_mm": rec.get("mssd_mm"), "mspd_px": rec.get("mspd_px"),
+        vsd = rec.vsd_errors
+        metrics = {"correctness": rec.correctness, "mssd_mm": rec.mssd_mm, "mspd_px": rec.mspd_px,
                    "vsd": None if not vsd else float(np.mean(vsd))}
+        R, t, extra = est.R, est.t_mm, est.extra
         return InstanceLog(
             instance_index=0,  # the scene's place in the plan, set by run_sweep
-            method=str(rec["method"]),
+            method=rec.method,
             rgb=frame.rgb,
             depth_m=sensed["depth"],  # what the estimator saw
             segmentation=frame.segmentation,
@@ -422,12 +436,12 @@ class InstanceRunner:
             hypotheses=list(extra.get("hypotheses", ())),
             gripper_path_world_m=path,
             instance_id=task.instance_id,
-            model_name=str(rec.get("obj_name") or task.target),
-            visib_fract=rec.get("visib_fract"),
-            status=str(rec.get("status", "")),
-            reason=str(rec.get("reason", "")),
+            model_name=str(rec.obj_name or task.target),
+            visib_fract=rec.visib_fract,
+            status=rec.status,
+            reason=rec.reason,
             metrics=metrics,
-            pick=rec.get("pick"),
+            pick=rec.pick,
             factors=factor_values(task, cell),
             scene_objects=tuple(SceneObject(names[i], inst.R_cam_obj, inst.t_cam_obj_mm)
                                 for i, inst in enumerate(frame.instances) if i != frame.target_index),

@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 
 from sim_scenes.types import InstanceGT
-from tasks.errors import ResultsFormatError, TasksError
+from tasks.errors import ResultsFormatError
 from tasks.scoring.detection import (
     Detection,
-    decile_index,
     encode_mask_rle,
     read_detections,
     score_detections_from_gt,
@@ -67,20 +66,6 @@ def _all_perfect(scene: dict, scores: dict | None = None) -> list[Detection]:
         for i, gt in enumerate(gts):
             dets.append(_perfect(key, gt, (scores or {}).get((key, i), 0.9)))
     return dets
-
-
-def test_decile_edges():
-    assert decile_index(0.0) == 0
-    assert decile_index(0.0999) == 0
-    assert decile_index(0.1) == 1
-    assert decile_index(0.3) == 3
-    assert decile_index(0.7) == 7
-    assert decile_index(0.95) == 9
-    assert decile_index(1.0) == 9
-    with pytest.raises(TasksError, match="visib_fract"):
-        decile_index(1.5)
-    with pytest.raises(TasksError, match="visib_fract"):
-        decile_index(float("nan"))
 
 
 def test_perfect_detections_score_one_in_every_nonempty_decile(scene):

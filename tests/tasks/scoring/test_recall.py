@@ -1,5 +1,6 @@
 import dataclasses
 import logging
+import math
 
 import numpy as np
 import pytest
@@ -112,9 +113,34 @@ def test_decile_edges():
     assert visibility_decile(0.1) == 1
     assert visibility_decile(0.3) == 3 and visibility_decile(0.7) == 7 and visibility_decile(0.6) == 6
     assert visibility_decile(0.9999) == 9
-    assert visibility_decile(1.0) == 9
+    assert visibility_decile(1.0) == 9 and visibility_decile(0.95) == 9
     with pytest.raises(TasksError, match="outside"):
         visibility_decile(1.5)
+    with pytest.raises(TasksError, match="visib_fract"):
+        visibility_decile(float("nan"))
+
+
+def test_detection_bins_with_the_pose_rule():
+    # one rule: mAPD / mARD deciles are the UAR deciles (tasks.scoring.detection keeps no copy)
+    from tasks.scoring import detection, recall
+
+    assert detection.visibility_decile is recall.visibility_decile
+    assert not hasattr(detection, "decile_index") and not hasattr(detection, "NUM_DECILES")
+
+
+@pytest.mark.parametrize("k", range(1, 10))
+def test_decile_boundaries_within_float_rounding(k):
+    # a visible fraction of exactly k/10, however it was computed, opens decile k: a pixel ratio
+    # (what sim_scenes writes), the JSON decimal, and arithmetic that lands one ulp below the edge
+    # (1 - 0.9 = 0.09999999999999998: a plain floor(v * 10) puts it in decile 0)
+    for v in (k / 10, (k * 48) / 480, k * 0.1, 1 - (10 - k) / 10, math.nextafter(k / 10, 0.0)):
+        assert visibility_decile(v) == k, v
+    # one pixel short of the edge, at any image size up to 640 x 480, is still the decile below
+    for px_all in (10, 480, 4810, 640 * 480):
+        px_visib = k * px_all // 10
+        if px_visib * 10 == k * px_all:
+            assert visibility_decile(px_visib / px_all) == k
+        assert visibility_decile((px_visib - 1) / px_all) == k - 1
 
 
 def _instance(visib, correct):

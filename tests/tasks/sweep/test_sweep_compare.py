@@ -45,7 +45,7 @@ def test_paired_differences_match_records_by_folder_and_instance(folders):
 def test_low_deciles_hold_only_targets_under_half_visible(folders):
     result = compare_methods(folders, list(METHODS), reference=USER_ESTIMATOR)
     records = [r for f in folders for r in load_base_records(f)[USER_ESTIMATOR]]
-    low = [r for r in records if r["achieved_decile"] < 5]
+    low = [r for r in records if r.achieved_decile < 5]
     assert result["rows"]["fpfh-icp"]["vs_reference"]["low5"]["n_pairs"] == len(low)
 
 
