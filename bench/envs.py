@@ -22,6 +22,7 @@ import statistics
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -81,6 +82,7 @@ def benchmark_speed(
         t0 = time.perf_counter()
         _, info = env.reset(seed=int(rng.integers(2**31 - 1)))
         t1 = time.perf_counter()
+        action: dict[str, Any] | None
         if env_id == tasks.POSE_ENV_ID:
             action = {"R": info["R_cam_obj"], "t_mm": info["t_cam_obj_mm"], "score": np.array([1.0])}
         else:
@@ -92,7 +94,7 @@ def benchmark_speed(
         t3 = time.perf_counter()
         resets.append(t1 - t0)
         steps.append(t3 - t2)
-        successes += int(reward > 0)
+        successes += int(float(reward) > 0)
     env.close()
     return SpeedResult(
         median_reset_s=statistics.median(resets[1:]),
@@ -144,8 +146,8 @@ def benchmark_oracle(
                 continue
             fits += 1
             _, reward, _, _, info = env.step(action)
-            successes += int(reward > 0)
-            if reward <= 0:
+            successes += int(float(reward) > 0)
+            if float(reward) <= 0:
                 reasons.append(info["reason"].split(":")[0])
         rows.append(OracleRow(name, int(library.get(name).obj_id), episodes, fits, successes, tuple(reasons)))
     env.close()

@@ -22,6 +22,7 @@ import logging
 import resource
 import statistics
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -108,7 +109,7 @@ def run_estimator_benchmark(
     n_instances: int = 20,
     seed: int = 0,
     threads: int = 2,
-    weights: dict[str, str | Path] | None = None,
+    weights: Mapping[str, str | Path] | None = None,
     mesh: trimesh.Trimesh | None = None,
     cache_dir: Path | None = None,
     progress: bool = True,

@@ -137,14 +137,16 @@ def run_decile_hit_rate(
                 except OcclusionRequestError as exc:
                     log.warning("decile %s seed %d: %s", band, seed + 100 * d + s, exc)
                 else:
-                    met += in_band(frame.target.visib_fract, band)
+                    target = frame.target
+                    assert target is not None  # the generator always names its occlusion target
+                    met += in_band(target.visib_fract, band)
                     removed.append(bool(frame.meta["removed_clutter"]))
                     tries.append(frame.meta["tries"])
                     objects.append(len(frame.instances))
                 bar.update(1)
             rates[f"[{band[0]:.1f}, {band[1]:.1f}{']' if band[1] >= 1.0 else ')'}"] = met / per_decile
         bar.close()
-    result = {
+    result: dict[str, Any] = {
         "per_decile": rates,
         "overall": float(np.mean(list(rates.values()))),
         "removed_clutter_rate": float(np.mean(removed)) if removed else 0.0,
@@ -153,8 +155,8 @@ def run_decile_hit_rate(
     }
     if print_report:
         print(f"decile hit rate, {per_decile} requests per decile:")
-        for band, rate in rates.items():
-            print(f"  {band}  {100 * rate:5.1f} %")
+        for label, rate in rates.items():
+            print(f"  {label}  {100 * rate:5.1f} %")
         print(f"  overall     {100 * result['overall']:5.1f} %  (mean {result['mean_tries']:.2f} tries, "
               f"{result['mean_objects']:.2f} objects; clutter removed from the corridor in "
               f"{100 * result['removed_clutter_rate']:.0f} % of scenes)")

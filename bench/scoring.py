@@ -100,7 +100,7 @@ def build_workload(
     im_id = 0
     with tqdm(total=n_instances, desc="building workload", unit="inst") as bar:
         while made < n_instances:
-            n_obj = int(min(rng.integers(2, 5), n_instances - made))
+            n_obj = min(int(rng.integers(2, 5)), n_instances - made)
             obj_ids = rng.choice(sorted(models), size=n_obj, replace=False)
             gts = []
             depth = np.zeros((height, width), dtype=np.float32)
@@ -161,7 +161,7 @@ def run_benchmark(n_instances: int = 1000, seed: int = 0) -> BenchmarkResult:
                 per_instance.append(dt / len(result))
         total = time.perf_counter() - start
     summary = summarize(scored, "uar") if scored else None
-    result = BenchmarkResult(
+    bench_result = BenchmarkResult(
         n_instances=len(scored),
         n_images=len(images),
         total_s=total,
@@ -170,11 +170,11 @@ def run_benchmark(n_instances: int = 1000, seed: int = 0) -> BenchmarkResult:
         ar=summary.ar if summary else float("nan"),
     )
     print(
-        f"scored {result.n_instances} instances in {result.n_images} images: total {result.total_s:.2f} s, "
-        f"median {1000 * result.median_per_instance_s:.1f} ms/instance, {1000 * result.median_per_image_s:.1f} ms/image "
-        f"(target: 1,000 instances <= 60 s); AR of the noisy estimates {result.ar:.3f}"
+        f"scored {bench_result.n_instances} instances in {bench_result.n_images} images: total {bench_result.total_s:.2f} s, "
+        f"median {1000 * bench_result.median_per_instance_s:.1f} ms/instance, {1000 * bench_result.median_per_image_s:.1f} ms/image "
+        f"(target: 1,000 instances <= 60 s); AR of the noisy estimates {bench_result.ar:.3f}"
     )
-    return result
+    return bench_result
 
 
 def benchmark_renderer(repeats: int = 50, width: int = 640, height: int = 480) -> dict[str, float]:

@@ -102,6 +102,20 @@ def test_the_round_word_check_finds_the_word_and_spares_real_uses(tmp_path):
     assert round_word_hits(sorted(tmp_path.iterdir()), tmp_path) == [f"notes.md:2: The Twelfth {WORD.title()}'s draw"]
 
 
+#: Only shipped network weights may be large; data, curves and records stay small.
+LARGE_FILE_BYTES = 1_000_000
+LARGE_FILES_ALLOWED = "waldo/weights/*"
+
+
+def test_no_large_tracked_file_outside_the_weights():
+    large = [
+        f"{p.relative_to(ROOT).as_posix()} ({p.stat().st_size / 1e6:.1f} MB)"
+        for p in _tracked_files()
+        if p.stat().st_size > LARGE_FILE_BYTES and not fnmatch.fnmatch(p.relative_to(ROOT).as_posix(), LARGE_FILES_ALLOWED)
+    ]
+    assert not large, "tracked files over 1 MB outside waldo/weights/ (keep data in runs/ or the cache):\n" + "\n".join(large)
+
+
 def test_readme_is_short():
     lines = README.read_text().splitlines()
     assert len(lines) <= README_MAX_LINES, f"README.md has {len(lines)} lines: move sections into docs/ (at most {README_MAX_LINES})"

@@ -154,6 +154,10 @@ class PipelineConfig:
     # RANSAC + ICP runs of the registration prior (networks with matcher.registration_prior); the
     # best by ICP score is kept. More runs: a more reliable prior, ~60-80 ms each on this CPU.
     prior_runs: int = 3
+    # ... stopping early after the first run whose ICP score (RegistrationPrior.fitness, in [0, 1])
+    # is above this: a confident first registration is rarely beaten by the later ones, which cost as
+    # much each (1.0: every run is made)
+    prior_stop_above: float = 1.0
     # How the prior registers (waldo.prior.REGISTRATIONS): "compact" (the first recipe's: FPFH radii
     # 0.2 / 0.4 radius on a 0.06 grid, ICP down to 0.04) or "fpfh-icp" (the fpfh-icp baseline's tuned
     # settings: FPFH radius 0.8 on a 0.1 grid, a fine ICP on a 0.03 cloud against the whole model).
@@ -449,6 +453,8 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError(f"pipeline.visibility_power={p.visibility_power} must be > 0 (1 = sample proportional to visibility)")
     if p.prior_runs < 1:
         raise WaldoError(f"pipeline.prior_runs={p.prior_runs} must be >= 1")
+    if not 0.0 <= p.prior_stop_above <= 1.0:
+        raise WaldoError(f"pipeline.prior_stop_above={p.prior_stop_above!r} must be in [0, 1] (an ICP score; 1.0: no early stop)")
     if p.prior_normals not in ("depth", "pca"):
         raise WaldoError(f"pipeline.prior_normals={p.prior_normals!r}; expected 'depth' or 'pca'")
     if not (math.isfinite(p.prior_normal_radius) and p.prior_normal_radius > 0):

@@ -322,7 +322,9 @@ def observation_registrations(
     normals = obs.normals
     if p.prior_normals == "pca":  # the camera sits at the origin of the camera frame: -centroid / radius here
         normals = fitted_normals(obs.points, -np.asarray(obs.centroid_mm, dtype=np.float64) / obs.radius_mm, p.prior_normal_radius)
-    return registration_runs(obs.points, normals, ref_pts, ref_nrm, p.prior_runs, seed, REGISTRATIONS[p.prior_registration])
+    return registration_runs(
+        obs.points, normals, ref_pts, ref_nrm, p.prior_runs, seed, REGISTRATIONS[p.prior_registration], p.prior_stop_above
+    )
 
 
 def observation_prior(

@@ -190,10 +190,13 @@ def registration_runs(
     runs: int = 3,
     seed: int = 0,
     settings: RegistrationSettings | None = None,
+    stop_above: float = 1.0,
 ) -> list[RegistrationPrior]:
     """Every one of ``runs`` FPFH-RANSAC registrations of the observed cloud to the model cloud,
     each refined by ICP and scored (``RegistrationPrior.fitness``), in run order; empty when a
-    cloud is too small to register.
+    cloud is too small to register. The runs stop early after the first whose score is above
+    ``stop_above`` (scores lie in [0, 1], so the default 1.0 makes every run): the runs made are
+    the first ones of the full list, since run ``r``'s seed does not depend on the others.
 
     obs_points / obs_normals: (No, 3) normalised observation frame (normals towards the camera);
     model_points / model_normals: (Nm, 3) model frame / radius (normals outwards). The model
@@ -235,6 +238,8 @@ def registration_runs(
             # T maps observation -> model; inverted to the convention used everywhere: p_obs = R p_model + t
             R, t = invert_rigid(T[:3, :3], T[:3, 3])
             out.append(RegistrationPrior(R=R, t=t, fitness=score, found=True))
+            if score > stop_above:  # confident enough: the later runs would rarely beat it
+                break
     return out
 
 
@@ -256,10 +261,13 @@ def registration_prior(
     runs: int = 3,
     seed: int = 0,
     settings: RegistrationSettings | None = None,
+    stop_above: float = 1.0,
 ) -> RegistrationPrior:
     """The best of ``runs`` FPFH-RANSAC registrations of the observed cloud to the model cloud:
     ``best_registration`` of ``registration_runs`` (same arguments)."""
-    return best_registration(registration_runs(obs_points, obs_normals, model_points, model_normals, runs, seed, settings))
+    return best_registration(
+        registration_runs(obs_points, obs_normals, model_points, model_normals, runs, seed, settings, stop_above)
+    )
 
 
 def _fourier(x: np.ndarray) -> np.ndarray:

@@ -142,7 +142,7 @@ def _run(args: argparse.Namespace) -> int:
     # several target objects: each image takes one of them in turn as its occlusion target
     # (plan_requests); a single one is the scene config's target
     in_turn = targets is not None and len(targets) > 1
-    requests = plan_requests(bands, args.count, args.seed, targets=targets if in_turn else ())
+    requests = plan_requests(bands, args.count, args.seed, targets=targets if in_turn and targets is not None else ())
     base = _scene_config(args, None if in_turn else targets)
     resolved: dict[str, Any] = {
         "command": "scenes",

@@ -330,7 +330,7 @@ def run(args: argparse.Namespace) -> int:
         from tasks.evaluation.estimate import images_per_decile
 
         dataset = ImageSubset(full, images_per_decile(full, per_decile) or set())
-    settings = {
+    settings: dict[str, Any] = {
         "dataset": str(args.dataset),
         "split": split,
         "results": str(args.results),

@@ -25,6 +25,7 @@ import logging
 import math
 import shlex
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -107,7 +108,7 @@ def diagnose(args: argparse.Namespace, data_fallback: Any) -> int:
         val_sets = sets_by_settings[key]
         t0 = time.perf_counter()
         net = net.to(args.device)
-        validation = {}
+        validation: dict[str, dict[str, Any]] = {}
         for vset in val_sets:
             metrics = evaluate(net, vset, cfg, loss, args.device, seed=args.seed, progress=progress)
             validation[vset.name] = {"step": meta.get("steps"), **metrics}
@@ -137,6 +138,6 @@ def diagnose(args: argparse.Namespace, data_fallback: Any) -> int:
     return 0
 
 
-def _fig(metrics: dict[str, float], key: str) -> str:
+def _fig(metrics: Mapping[str, Any], key: str) -> str:
     v, se = metrics.get(key, math.nan), metrics.get(key + "_se", math.nan)
     return f"{v:.3f} +- {se:.3f}"

@@ -39,8 +39,9 @@ class ResetSafeEnvChecker(PassiveEnvChecker):
             return self.env.step(action)
         return super().step(action)
 
+    # gymnasium's Wrapper declares spec as a plain attribute
     @property
-    def spec(self) -> EnvSpec | None:
+    def spec(self) -> EnvSpec | None:  # type: ignore[override]
         # the spec a plain wrapper records (this wrapper in additional_wrappers), not the upstream
         # checker's, which would re-enable gymnasium's checker on gym.make(env.spec)
         return gym.Wrapper.spec.fget(self)  # type: ignore[attr-defined]

@@ -242,6 +242,7 @@ class OccludedSceneEnv(gym.Env):
         self._require_episode("restart_episode()")
         self._initialize_episode(self.np_random, {})
         self._done = False
+        assert self._obs is not None  # _require_episode: a reset has succeeded
         return {k: (v if k == "obj_id" else np.copy(v)) for k, v in self._obs.items()}, dict(self._info)
 
     def step(self, action: Any) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
@@ -255,6 +256,7 @@ class OccludedSceneEnv(gym.Env):
             result = {"success": False, "reward": 0.0, "reason": f"invalid_action: {exc}"}
         reward = float(result.pop("reward"))
         # A fresh copy: callers keep observations, and reset's must not change under them.
+        assert self._obs is not None
         obs = {k: (v if k == "obj_id" else np.copy(v)) for k, v in self._obs.items()}
         return obs, reward, True, False, result
 

@@ -68,10 +68,14 @@ _CACHE: OrderedDict[tuple[str, GraspParams], GraspCandidates] = OrderedDict()
 
 
 class PoseLike(Protocol):
-    """Anything with an object pose in the camera frame: ``PoseEstimate``, ``InstanceGT``."""
+    """Anything with an object pose in the camera frame: ``PoseEstimate``, ``InstanceGT``
+    (read-only, so frozen dataclasses qualify)."""
 
-    R_cam_obj: np.ndarray
-    t_cam_obj_mm: np.ndarray
+    @property
+    def R_cam_obj(self) -> np.ndarray: ...
+
+    @property
+    def t_cam_obj_mm(self) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -615,7 +619,7 @@ def obstacle_points_from_depth(
     mask = np.asarray(target_mask, dtype=np.uint8)
     if mask_margin_px > 0:
         kernel = np.ones((2 * mask_margin_px + 1, 2 * mask_margin_px + 1), dtype=np.uint8)
-        mask = cv2.dilate(mask, kernel)
+        mask = np.asarray(cv2.dilate(mask, kernel), dtype=np.uint8)
     points_mm = backproject_depth(depth_m, K, mask == 0) * 1000.0
     T = np.asarray(T_world_cam_mm, dtype=np.float64)
     z_world = points_mm @ T[2, :3] + T[2, 3]

@@ -132,7 +132,7 @@ def method_path(method: str) -> str:
     return f"{WORLD}/{method_part(method)}"
 
 
-def eye_near(target_m: Sequence[float], camera_m: Sequence[float], radius_m: float) -> rrb.EyeControls3D:
+def eye_near(target_m: Sequence[float] | np.ndarray, camera_m: Sequence[float] | np.ndarray, radius_m: float) -> rrb.EyeControls3D:
     """A 3D eye about five object radii from the target, from the camera's side but 35 degrees
     around it (so that depth errors show), z up."""
     target = np.asarray(target_m, dtype=np.float64)

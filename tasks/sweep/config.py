@@ -47,7 +47,7 @@ def parse_levels(name: str, value: Any, kind: type = float) -> tuple[Any, ...]:
     )
     if not items:
         raise TasksError(f"{name}: no levels given; pass a comma-separated list such as 0,0.5,1")
-    levels = []
+    levels: list[Any] = []
     for item in items:
         try:
             number = float(item)

@@ -121,14 +121,15 @@ def factor_report(summary: dict[str, Any]) -> str:
 
 def markdown_report(summary: dict[str, Any]) -> str:
     """Per-decile AR and UAR per method, and pick success beside the oracle, as markdown."""
-    methods = summary.get("methods", {})
+    methods: dict[str, Any] = summary.get("methods", {})
     lines = ["## Pose recall per visibility decile (BOP AR = mean of VSD, MSSD, MSPD recall)", ""]
     header = "| method | UAR | AR | " + " | ".join(DECILE_LABELS) + " |"
     lines += [header, "|" + "---|" * (3 + len(DECILE_LABELS))]
     for name, m in methods.items():
         cells = [_fmt(None if d is None else d.get("ar")) for d in m.get("per_decile", [None] * 10)]
         lines.append(f"| {name} | {_fmt(m.get('uar'))} | {_fmt(m.get('ar'))} | " + " | ".join(cells) + " |")
-    counts = next(iter(methods.values()), {}).get("per_decile", [None] * 10) if methods else [None] * 10
+    first: dict[str, Any] = next(iter(methods.values()), {})
+    counts = first.get("per_decile", [None] * 10)
     lines.append("| *instances* | | | " + " | ".join("0" if d is None else str(d.get("count", 0)) for d in counts) + " |")
     lines += ["", "| method | AR_VSD | AR_MSSD | AR_MSPD | median s / instance | p90 s |", "|---|---|---|---|---|---|"]
     for name, m in methods.items():

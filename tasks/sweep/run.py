@@ -145,7 +145,9 @@ def _merged_config(out: Path, config: SweepConfig) -> SweepConfig:
         methods=tuple(dict.fromkeys([*saved.methods, *config.methods])),
         deciles=tuple(sorted({*saved.deciles, *config.deciles})),
         per_decile=max(saved.per_decile, config.per_decile),
-        **{k: tuple(sorted({*getattr(saved, k), *getattr(config, k)})) for k in ("distractors", "depth_noise", "mask_noise")},
+        distractors=tuple(sorted({*saved.distractors, *config.distractors})),
+        depth_noise=tuple(sorted({*saved.depth_noise, *config.depth_noise})),
+        mask_noise=tuple(sorted({*saved.mask_noise, *config.mask_noise})),
     )
 
 

@@ -211,7 +211,7 @@ def summarize_records(
             found[k].add(f[k])
         by_cell.setdefault(cell_of(f), {}).setdefault(rec.method, []).append(rec)
     levels = {k: tuple(sorted(levels[k] if levels else found[k])) for k in FACTORS}
-    base = base_levels(levels) if all(levels.values()) else dict(_PREFERRED_BASE)
+    base: dict[str, Any] = base_levels(levels) if all(levels.values()) else dict(_PREFERRED_BASE)
     scored = [m for m in methods if m != ORACLE]
 
     cells = []

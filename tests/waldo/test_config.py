@@ -60,3 +60,11 @@ def test_counts_are_checked_before_what_derives_from_them(key, value):
     with pytest.raises(WaldoError, match=rf"pipeline\.{key}={value!r}; expected an integer >= 1") as info:
         config_from_dict({"pipeline": {key: value}})
     assert "pooled_hypotheses" not in str(info.value)
+
+
+def test_the_priors_early_stop_is_a_score_in_0_1_and_off_in_sam6d():
+    assert preset("sam6d").pipeline.prior_stop_above == 1.0  # 1.0: every run is made
+    assert preset("waldo").replace(**{"pipeline.prior_stop_above": 0.7}).pipeline.prior_stop_above == 0.7
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(WaldoError, match="prior_stop_above"):
+            preset("waldo").replace(**{"pipeline.prior_stop_above": bad})

@@ -375,6 +375,17 @@ def test_waldo_nonet_ranks_the_priors_runs_without_calling_the_network(box_scene
     assert np.linalg.norm(best.t_cam_obj_mm - box_scene.t_gt_mm) < 0.1 * box_scene.model.diameter_mm
 
 
+def test_the_priors_early_stop_reaches_the_registration(box_scene):
+    # prior_only returns one estimate per run made: with the stop at 0, the first run that
+    # registers ends them; the pose is the full run list's first
+    cfg = with_tiny_backbone(preset("waldo-nonet"))
+    full = WaldoEstimator(cfg, weights="random", seed=5).estimate(box_scene.observation, box_scene.model)
+    stop = WaldoEstimator(cfg.replace(**{"pipeline.prior_stop_above": 0.0}), weights="random", seed=5)
+    one = stop.estimate(box_scene.observation, box_scene.model)
+    assert isinstance(full, list) and isinstance(one, list) and len(full) == cfg.pipeline.prior_runs > len(one) == 1
+    assert any(np.array_equal(one[0].R_cam_obj, e.R_cam_obj) for e in full)
+
+
 def test_waldo_nonets_runs_hold_the_prior_waldo_computes(box_scene):
     # waldo with the prior's pose as one more hypothesis shows its prior; waldo-nonet's runs, from
     # the same draws and RANSAC seeds, include that pose (the best of them by ICP score)

@@ -156,3 +156,26 @@ def test_the_prior_is_the_best_of_its_runs(sample, box_scene):
     np.testing.assert_array_equal(registration_runs(*args, runs=2, seed=4)[1].R, runs[1].R)
     assert best_registration([]) is NO_PRIOR
     assert best_registration([RegistrationPrior(np.eye(3), np.zeros(3), 0.0, True)]) is NO_PRIOR
+
+
+def test_the_runs_stop_after_the_first_confident_one(sample, box_scene):
+    from waldo.prior import registration_runs
+
+    ref_pts, ref_nrm = model_reference(box_scene.model)
+    args = (sample.obs.points, sample.obs.normals, ref_pts, ref_nrm)
+    full = registration_runs(*args, runs=3, seed=4)
+    assert len(registration_runs(*args, runs=3, seed=4, stop_above=1.0)) == 3  # the default: every run
+    # stopping after run r keeps exactly the first r + 1 runs of the full list
+    for r, run in enumerate(full):
+        below = [s.fitness for s in full[:r]]
+        if any(f > run.fitness - 1e-9 for f in below):
+            continue  # an earlier run already clears any threshold this one would
+        threshold = max([*below, 0.0]) if r else run.fitness - 1e-6
+        stopped = registration_runs(*args, runs=3, seed=4, stop_above=threshold)
+        assert len(stopped) == r + 1
+        for a, b in zip(stopped, full, strict=False):
+            np.testing.assert_array_equal(a.R, b.R)
+            assert a.fitness == b.fitness
+    # a threshold of 0 stops after the first run that registered at all; registration_prior reads it too
+    one = registration_prior(*args, runs=3, seed=4, stop_above=0.0)
+    np.testing.assert_array_equal(one.R, full[0].R)
