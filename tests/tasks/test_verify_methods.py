@@ -21,7 +21,7 @@ def test_fpfh_icp_verify_gets_the_candidate_budget_of_nine_hypotheses():
     assert est.base.settings.n_hypotheses == 9 and est.base.settings.seed == 3
     icp = build_estimator("fpfh-icp+verify-icp")
     assert icp.settings.icp and icp.base.settings.n_hypotheses == 9
-    assert build_estimator("fpfh-icp").settings.n_hypotheses == 5  # the plain baseline keeps its own
+    assert build_estimator("fpfh-icp").settings.n_hypotheses == 8  # the plain baseline keeps its own
 
 
 def test_learned_methods_with_the_suffix_load_the_base_weights():

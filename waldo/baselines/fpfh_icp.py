@@ -61,21 +61,25 @@ _reg = o3d.pipelines.registration
 class FpfhIcpSettings:
     """Knobs of the ``fpfh-icp`` baseline; lengths are fractions of the object diameter or voxels.
 
-    How the defaults were chosen: a one-knob-at-a-time sweep around Open3D's tutorial settings on
-    90 rendered partial views (5 YCB objects: mustard bottle, power drill, mug, bleach cleanser,
-    banana; 6 random poses each at 0.6-0.9 m, 640x480, 1 mm depth noise; a random half-plane cut
-    leaving 100 / 60 / 30 % of the mask), success = max vertex distance < 0.1 x diameter:
+    How the defaults were chosen: on the validation split (objects 301-309, never trained on or
+    published), one knob at a time around the starting settings below, 200 occlusion targets (20 per
+    decile, ``waldo-bench scenes --split val --out runs/val_tune --deciles all --count 20 --seed
+    4242``), paired UAR difference to the starting point with a 95 % stratified bootstrap interval; a
+    knob changes only when that interval lies above 0 (``python -m bench.probes.val_tuning --dataset
+    runs/val_tune --grid fpfh-icp``, docs/design-decisions.md "Validation tuning of fpfh-icp and the
+    prior"):
 
-    * voxel 0.05 x diameter: 0.03 gained ~2 points for 3x the time, 0.07 lost ~7 points.
-    * FPFH radius 8 voxels: 3 / 5 / 8 / 10 gave 58 / 62 / 66-67 / 68 % (8 is cheaper than 10).
-    * RANSAC 50k iterations, confidence 0.999: 10k-200k changed success by < 2 points, 20k
-      lost ~6 at 5 hypotheses; inlier distance 1.0 / 1.5 / 2.5 voxels made no difference.
-    * 5 hypotheses: 1 / 3 / 5 / 8 gave 52 / 62 / 76 / 76 %; the top-ranked pose was within
-      3 points of the best of the five, so the score ranks hypotheses well.
-    * ICP in two stages (3 then 1 voxels) at 0.015 x diameter: one 1-voxel stage lost ~2 points;
-      three stages or a coarser ICP cloud gained nothing. Mutual filtering: no gain.
-    * Normals: the depth-map normals averaged per voxel beat Open3D's re-fitted normals on the
-      downsampled cloud (73 % vs 63 % at a 2-voxel radius, 52 % at 3), so there is no normal radius.
+    * 8 hypotheses (from 5): +0.039 [+0.018, +0.063] (low-5 deciles +0.049 [+0.016, +0.089]) at
+      2.2x the latency (median 0.38 s against 0.18 s); 3 hypotheses -0.031 [-0.052, -0.011].
+    * voxel 0.05 x diameter: 0.04 +0.008 [-0.036, +0.053], 0.065 -0.051 [-0.099, -0.003].
+    * FPFH radius 8 voxels: 6 -0.021 [-0.054, +0.012], 10 +0.007 [-0.018, +0.033].
+    * ICP in two stages, 3 then 1 voxels: (2, 1) -0.002 [-0.013, +0.009], (4, 1.5) -0.007
+      [-0.017, +0.001].
+
+    The starting settings came from a one-knob sweep around Open3D's tutorial settings on rendered
+    partial views of five YCB objects, three of them test-split objects; RANSAC at 50k iterations
+    and confidence 0.999, the 1.5-voxel inlier distance, no mutual filter and the depth-map normals
+    averaged per voxel were kept from it untested on validation.
 
     voxel_frac: downsampling voxel for features and RANSAC, x diameter.
     feature_radius_vox: FPFH feature radius, in voxels.
@@ -105,7 +109,7 @@ class FpfhIcpSettings:
     icp_voxel_frac: float = 0.015
     icp_distances_vox: tuple[float, ...] = (3.0, 1.0)
     icp_max_iterations: int = 30
-    n_hypotheses: int = 5
+    n_hypotheses: int = 8
     max_observation_points: int = 4096
     radius_filter_scale: float = 1.2
     min_points: int = 10
