@@ -41,7 +41,12 @@ def register(subparsers: Any) -> None:
                    help="what executes the picks: floating (the free-floating 2F-85, default) or ur5e (the 2F-85 on a UR5e "
                         "beside the table: grasps out of its reach fail as unreachable)")
     p.add_argument("--weights", action="append", default=None, metavar="METHOD=PATH", help="checkpoint for a method (repeatable)")
-    p.add_argument("--objects", help="comma-separated target objects (default: the unseen test split)")
+    p.add_argument("--objects", help="comma-separated target objects (default: the --split objects)")
+    p.add_argument(
+        "--split", metavar="SPLIT",
+        help="the objects targets are drawn from: test (the unseen test split, default; what tables publish) or val "
+        "(the validation objects 301..309, what methods and settings are selected on)",
+    )
     p.add_argument("--distractors", metavar="K[,K...]", help="clutter objects per scene; levels, e.g. 0,3,6 (default 3)")
     p.add_argument(
         "--depth-noise", metavar="L[,L...]",
@@ -88,6 +93,7 @@ def _run(args: argparse.Namespace) -> int:
         "grasp_planner": args.grasp_planner,
         "robot": args.robot,
         "objects": args.objects,
+        "split": args.split,
         "distractors": args.distractors,
         "depth_noise": args.depth_noise,
         "mask_noise": args.mask_noise,

@@ -178,6 +178,10 @@ def _count(values: Iterable[int]) -> str:
     return str(lo) if lo == hi else f"{lo}-{hi}"
 
 
+#: How the protocol names a split's default target pool.
+_SPLIT_POOLS = {"test": "the default unseen test-split pool", "val": "the validation-split pool (objects 301..309)"}
+
+
 def protocol_lines(comparison: Mapping[str, Any], note: str = "") -> list[str]:
     """The table's protocol, read from the folders' saved sweep configs (plus ``note``)."""
     cfgs = comparison["folders"]
@@ -193,10 +197,15 @@ def protocol_lines(comparison: Mapping[str, Any], note: str = "") -> list[str]:
 
     n = {m: r["n_targets"] for m, r in comparison["rows"].items()}
     objects = values("objects")
+    # a folder written before the split option drew its targets from the test split
+    splits = list(dict.fromkeys(str(c.get("split") or "test") for c in cfgs))
+    pool = " / ".join(_SPLIT_POOLS.get(s, f"the {s}-split pool") for s in splits)
     lines = [
         f"- Sweeps: {', '.join(c['folder'] for c in cfgs)}; seeds {values('seed')}; deciles {values('deciles')} "
         f"at {values('per_decile')} instances each (one occlusion target per scene, {values('distractors')} distractors).",
-        f"- Targets: {'the default unseen test-split pool' if objects in ('', 'None') else objects}; "
+        f"- Split: {' / '.join(splits)}" + (
+            "; validation objects: a selection input, not a test result." if "val" in splits else "."),
+        f"- Targets: {pool if objects in ('', 'None') else objects}; "
         f"{_count(n.values())} targets per method (achieved visibility deciles; fully hidden targets "
         "are no targets).",
         f"- Masks: {values('masks')} (ground-truth visible masks where gt); depth noise {values('depth_noise')}, "

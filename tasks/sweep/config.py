@@ -17,6 +17,7 @@ __all__ = [
     "ORACLE",
     "DEFAULT_DISTRACTORS",
     "FACTORS",
+    "SPLITS",
     "SweepConfig",
     "decile_band",
     "load_sweep_config",
@@ -27,6 +28,8 @@ N_DECILES = 10
 ORACLE = "oracle"
 #: Clutter objects of a scene when the sweep does not say (the level whose keys carry no tag).
 DEFAULT_DISTRACTORS = 3
+#: The object splits a sweep's targets can be drawn from (``SweepConfig.split``).
+SPLITS = ("test", "val")
 #: The factors a sweep crosses with the deciles, in the order of a record key's tags.
 FACTORS = ("distractors", "depth_noise", "mask_noise", "masks")
 
@@ -75,8 +78,12 @@ class SweepConfig:
     deciles: which visibility deciles (0 = 0-10 % visible ... 9 = 90-100 %).
     natural: no occlusion control: ``10 x per_decile`` clutter scenes whose target visibility
         falls as it happens (``--deciles natural``); ``deciles`` is then ignored.
-    per_decile: instances per decile. objects: target pool (default: the unseen test split and
+    per_decile: instances per decile. objects: target pool (default: the ``split``'s objects and
         the ``meshes``; with ``pick`` only the objects that fit the gripper, and the meshes).
+    split: the objects the targets are drawn from: ``test`` (the unseen test split of the built-in
+        40 objects, what published tables read) or ``val`` (the validation objects 301..309, what
+        methods and settings are selected on; their library, ``ObjectLibrary.default(validation=True)``,
+        also lends them as clutter). A ``test`` sweep's scenes and records are those of earlier versions.
     meshes: ``PATH[:UNIT]`` custom meshes added to the library (unit mm|cm|m, default mm).
     Factors, each a tuple of levels crossed with the deciles into a grid:
         distractors: clutter objects per scene; depth_noise: depth-noise level (0 = exact, 1 =
@@ -109,6 +116,7 @@ class SweepConfig:
     grasp_planner: str | None = None
     weights: Mapping[str, str] = field(default_factory=dict)
     objects: tuple[str, ...] = ()
+    split: str = "test"
     distractors: tuple[int, ...] = (DEFAULT_DISTRACTORS,)
     depth_noise: tuple[float, ...] = (0.0,)
     mask_noise: tuple[float, ...] = (0.0,)
@@ -139,6 +147,11 @@ class SweepConfig:
         object.__setattr__(self, "methods", tuple(parse_methods(",".join(self.methods))))
         object.__setattr__(self, "deciles", tuple(sorted(set(_decile_ints(self.deciles)))))
         object.__setattr__(self, "objects", tuple(self.objects))
+        if not isinstance(self.split, str) or self.split not in SPLITS:
+            raise TasksError(
+                f"split={self.split!r}: choose one of {list(SPLITS)} (test: the unseen test objects, what tables "
+                "publish; val: the validation objects 301..309, what methods and settings are selected on)"
+            )
         if not isinstance(self.weights, Mapping):
             raise TasksError(f"weights={self.weights!r}: expected a mapping of method to checkpoint, e.g. weights: {{waldo: w.pt}}")
         object.__setattr__(self, "weights", dict(self.weights))
@@ -224,7 +237,7 @@ class SweepConfig:
         Factor levels, deciles, methods and counts are not among them: a changed grid adds its
         new cells beside the old ones."""
         d = self.to_dict()
-        return {k: d[k] for k in ("seed", "pick", "grasp_planner", "weights", "objects", "meshes", "natural", "width", "height", "robot")}
+        return {k: d[k] for k in ("seed", "pick", "grasp_planner", "weights", "objects", "split", "meshes", "natural", "width", "height", "robot")}
 
 
 #: The boolean settings (a YAML ``"no"`` is a string, which would read as true).

@@ -153,10 +153,13 @@ def work_items(config: SweepConfig, tasks: Sequence[InstanceTask], done: Any) ->
 
 
 def sweep_library(config: SweepConfig) -> Any:
-    """The built-in library plus the sweep's custom meshes (ids from 1001 in the given order)."""
+    """The built-in library (with the validation objects when ``config.split`` is ``val``) plus the
+    sweep's custom meshes (ids from 1001 in the given order). Every part of a sweep (plan, workers,
+    warm-up, recording) builds its library here, so all of them see the same objects."""
     from sim_scenes.objects import ObjectLibrary
 
-    library = ObjectLibrary.default()
+    # a test sweep keeps the 40-object library: its seeded scenes stay those of earlier versions
+    library = ObjectLibrary.default(validation=config.split == "val")
     for spec in config.meshes:
         path, _, unit = spec.rpartition(":")
         library.add_mesh(path, unit=unit)
@@ -164,17 +167,17 @@ def sweep_library(config: SweepConfig) -> Any:
 
 
 def default_pool(config: SweepConfig, library: Any = None) -> list[str]:
-    """The target pool: ``config.objects``, else the test split and the custom meshes (when
-    picking, the test objects that fit the gripper, and the meshes)."""
+    """The target pool: ``config.objects``, else the ``config.split`` objects and the custom meshes
+    (when picking, that split's objects that fit the gripper, and the meshes)."""
     library = sweep_library(config) if library is None else library
     if config.objects:
         return [library.get(o).name for o in config.objects]
     custom = [a.name for a in library if a.source == "custom"]
-    pool = [n for n in library.names(split="test") if n not in custom]
+    pool = [n for n in library.names(split=config.split) if n not in custom]
     if config.pick:
         from tasks.envs.pick_env import PICKABLE_OBJECTS
 
         pool = [n for n in pool if n in PICKABLE_OBJECTS]
         if not pool and not custom:
-            raise TasksError("no test-split object fits the gripper; pass objects=... explicitly")
+            raise TasksError(f"no {config.split}-split object fits the gripper; pass objects=... explicitly")
     return pool + custom
