@@ -246,12 +246,14 @@ _ARCH = MatcherConfig(registration_prior=True, prior_kernel=True)
 
 
 #: The registration prior of both presets (the same prior for both, so they still differ only in
-#: WALDO's extensions): the fpfh-icp baseline's tuned recipe, best of 3 runs, chosen on
-#: two validation sets disjoint from the evaluation: 150 seen-object images (UAR 0.833, tied with the
-#: one "compact" run before it) and 100 images of four untextured meshes that are neither in
-#: the library nor among the generalisation check's (scripts/generalisation_meshes.py --validation):
-#: 0.655 against 0.423 for one compact run, 0.572 for three, 0.566 for one fpfh-icp run.
-_PRIOR_RUNS = 3
+#: WALDO's extensions): the fpfh-icp baseline's recipe, best of 5 runs, on the depth map's normals.
+#: Chosen on the validation split (objects 301-309), one knob at a time around 3 runs of this
+#: recipe, 200 occlusion targets, paired UAR difference with a 95 % stratified bootstrap interval,
+#: a knob changing only when its interval lies above 0 (bench.probes.val_tuning --grid prior):
+#: 5 runs +0.016 [+0.004, +0.030], 1 run -0.065 [-0.096, -0.036], the "compact" recipe -0.005
+#: [-0.043, +0.033], fitted normals (prior_normals="pca", radius 0.15 / 0.25) -0.025 [-0.063,
+#: +0.014] / -0.032 [-0.068, +0.005].
+_PRIOR_RUNS = 5
 _PRIOR_REGISTRATION = "fpfh-icp"
 #: The prior reads the depth map's normals (``prior_normals="depth"``). Normals
 #: fitted to each point's neighbours (``"pca"``, 0.25 radius) were chosen on the two validation sets

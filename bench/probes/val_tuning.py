@@ -43,8 +43,13 @@ from tasks.sweep.summary import paired_difference
 LOW_DECILES = range(5)
 SEED = 0
 
-#: one knob at a time around FpfhIcpSettings' defaults (voxel 0.05, radius 8 voxels, 5 hypotheses,
-#: ICP at 3 then 1 voxels); the first entry is the default
+#: the settings the tuning started from (FpfhIcpSettings before it: 5 hypotheses); every
+#: candidate is these with one knob changed, so the probe reproduces the tuning whatever the
+#: defaults are now (8 hypotheses, the tuning's outcome)
+FPFH_ICP_START: dict[str, Any] = {"n_hypotheses": 5}
+
+#: one knob at a time around the starting settings (voxel 0.05, radius 8 voxels, 5 hypotheses,
+#: ICP at 3 then 1 voxels); the first entry is the starting point
 FPFH_ICP_GRID: tuple[tuple[str, dict[str, Any]], ...] = (
     ("default", {}),
     ("voxel_frac=0.04", {"voxel_frac": 0.04}),
@@ -57,8 +62,12 @@ FPFH_ICP_GRID: tuple[tuple[str, dict[str, Any]], ...] = (
     ("icp_distances_vox=(4,1.5)", {"icp_distances_vox": (4.0, 1.5)}),
 )
 
+#: the prior the tuning started from (the presets before it: 3 runs); as for fpfh-icp, every
+#: candidate is these with one knob changed (the presets now run 5, the tuning's outcome)
+PRIOR_START: dict[str, Any] = {"pipeline.prior_runs": 3}
+
 #: one knob at a time around the presets' prior (3 fpfh-icp runs on the depth map's normals),
-#: run by the ``waldo`` preset with its shipped weights; the first entry is the default
+#: run by the ``waldo`` preset with its shipped weights; the first entry is the starting point
 PRIOR_GRID: tuple[tuple[str, dict[str, Any]], ...] = (
     ("default", {}),
     ("prior_runs=1", {"pipeline.prior_runs": 1}),
@@ -75,16 +84,16 @@ GRIDS: dict[str, tuple[str, tuple[tuple[str, dict[str, Any]], ...]]] = {
 
 
 def build_candidate(method: str, overrides: dict[str, Any]) -> Any:
-    """The estimator of one candidate: ``fpfh-icp`` with ``FpfhIcpSettings`` fields replaced, or
-    the ``waldo`` preset (shipped weights) with dotted config fields replaced."""
+    """The estimator of one candidate: ``fpfh-icp`` at ``FPFH_ICP_START`` with ``FpfhIcpSettings`` fields replaced, or
+    the ``waldo`` preset (shipped weights) at ``PRIOR_START`` with dotted config fields replaced."""
     if method == "fpfh-icp":
         from waldo.baselines.fpfh_icp import FpfhIcpEstimator, FpfhIcpSettings
 
-        return FpfhIcpEstimator(dataclasses.replace(FpfhIcpSettings(seed=SEED), **overrides))
+        return FpfhIcpEstimator(dataclasses.replace(FpfhIcpSettings(seed=SEED), **{**FPFH_ICP_START, **overrides}))
     from waldo.config import preset
     from waldo.pipeline import WaldoEstimator
 
-    return WaldoEstimator(preset(method).replace(**overrides), seed=SEED)
+    return WaldoEstimator(preset(method).replace(**{**PRIOR_START, **overrides}), seed=SEED)
 
 
 def evaluate(dataset_dir: Path, estimator: Any, desc: str) -> dict[str, Any]:
