@@ -155,8 +155,9 @@ class PipelineConfig:
     # best by ICP score is kept. More runs: a more reliable prior, ~60-80 ms each on this CPU.
     prior_runs: int = 3
     # ... stopping early after the first run whose ICP score (RegistrationPrior.fitness, in [0, 1])
-    # is above this: a confident first registration is rarely beaten by the later ones, which cost as
-    # much each (1.0: every run is made)
+    # is above this (1.0: every run is made). Off in both presets: wrong registrations score as high
+    # as right ones, so on 200 validation targets (3 runs) a stop above 0.7 / 0.8 cost waldo
+    # -0.042 [-0.066, -0.020] / -0.027 [-0.046, -0.010] UAR (bench/probes/latency_cuts.py)
     prior_stop_above: float = 1.0
     # How the prior registers (waldo.prior.REGISTRATIONS): "compact" (the first recipe's: FPFH radii
     # 0.2 / 0.4 radius on a 0.06 grid, ICP down to 0.04) or "fpfh-icp" (the fpfh-icp baseline's tuned
@@ -199,6 +200,11 @@ class PipelineConfig:
     # dense pass when that pass worsens its Eq. 3 fit, so a dense stage that moves a good pose off
     # the surface cannot make it worse (still K estimates, one per hypothesis).
     refine_guard: bool = False
+    # Only the hypotheses whose fit score is at least this share of the best one's go through the
+    # dense pass; the others keep their coarse pose and fit, and are still ranked (0: all K are
+    # refined, as the paper; the waldo preset's choice is _DENSE_KEEP). With the "confidence"
+    # ranking all K are refined: an unrefined hypothesis has no dense confidence to rank by.
+    dense_keep_within: float = 0.0
     # Depth refinement (the waldo-icp preset; BOP's depth-refinement track, waldo.depth_refinement):
     # point-to-plane ICP of the observed cloud onto the model from each final pose, then the ranking.
     depth_refinement: bool = False
@@ -288,6 +294,15 @@ _CANDIDATES: dict[str, Any] = {"prior_free_pass": True, "prior_free_skip_above":
 #: against 0.820 on seen objects. The dense stage does not draw hypotheses, so the dense phase of
 #: the networks leaves this choice standing.
 _BUDGET: dict[str, Any] = {"hypothesis_samples": 3000, "hypothesis_keep": 150}
+#: waldo refines only the hypotheses that fit at least 0.9 x as well as the best one
+#: (``dense_keep_within``): a hypothesis that fits much worse before the dense pass is rarely the pick
+#: after it, and the dense pass is waldo's largest stage beyond sam6d's. Chosen on runs/val_tune (3
+#: prior runs; 0.5 / 0.8 / 0.9 tried) and confirmed on runs/val_lat (5 prior runs), 200 validation
+#: targets each, paired against refining all K (bench/probes/latency_cuts.py): UAR +0.001 [-0.007,
+#: +0.010] / -0.002 [-0.006, +0.001], median latency 0.90x / 0.91x per instance (0.5: -0.000 /
+#: -0.001 [-0.002, +0.000], 0.93x / 0.94x). Only the K hypotheses change, one of WALDO's extensions,
+#: so sam6d (K = 1) is unaffected.
+_DENSE_KEEP = 0.9
 
 
 def _waldo() -> WaldoConfig:
@@ -309,6 +324,7 @@ def _waldo() -> WaldoConfig:
         pipeline=PipelineConfig(
             hypotheses=3, refine_steps=1, prior_runs=_PRIOR_RUNS, prior_registration=_PRIOR_REGISTRATION, **_PRIOR_NORMALS,
             **_GUARD, **_BUDGET, **_CANDIDATES, sampling_method="fps", visibility_power=1.0, visibility_pass="best",
+            dense_keep_within=_DENSE_KEEP,
         ),
     )
 
@@ -422,6 +438,8 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError("pipeline.depth_refinement needs pipeline.pose_ranking='fit' (the refined poses are re-ranked by Eq. 3)")
     if p.refine_guard and p.pose_ranking != "fit":
         raise WaldoError("pipeline.refine_guard needs pipeline.pose_ranking='fit' (it compares Eq. 3 fits; unrefined poses have no dense confidence)")
+    if not 0.0 <= p.dense_keep_within <= 1.0:
+        raise WaldoError(f"pipeline.dense_keep_within={p.dense_keep_within!r} must be in [0, 1] (a share of the best fit; 0: refine all)")
     if p.stages not in ("all", "prior_only", "network_only"):
         raise WaldoError(f"pipeline.stages={p.stages!r}; expected 'all', 'prior_only' or 'network_only'")
     if p.stages != "all" and not m.registration_prior:

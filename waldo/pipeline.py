@@ -376,6 +376,11 @@ class WaldoEstimator:
         timings["dense_sampling"] = time.perf_counter() - t0
 
         R, t = hyp.R.to(dev), hyp.t.to(dev)
+        refined = None  # with dense_keep_within: the hypotheses the dense pass refines (the rest keep their coarse pose)
+        if p.dense_keep_within > 0 and p.pose_ranking == "fit" and R.shape[0] > 1:
+            coarse_fit = fit(hyp.R, hyp.t) if coarse_fit is None else coarse_fit
+            refined = torch.nonzero(coarse_fit >= p.dense_keep_within * coarse_fit.max()).flatten()
+            R, t = R[refined.to(dev)], t[refined.to(dev)]
         K = R.shape[0]
         pts_od = torch.as_tensor(dense_o.points, device=dev)[None].expand(K, -1, -1)
         pts_md = torch.as_tensor(dense_m.points, device=dev)[None].expand(K, -1, -1)
@@ -399,6 +404,10 @@ class WaldoEstimator:
             raise WaldoError("pipeline.refine_steps must be >= 1")
         if p.pose_ranking == "fit":  # Eq. 3 (fit_score) on the refined poses
             ranking = fit(R, t)
+            if refined is not None and coarse_fit is not None:  # the unrefined ones rank by their coarse fit
+                R_all, t_all, ranking_all = hyp.R.to(R).clone(), hyp.t.to(t).clone(), coarse_fit.to(ranking).clone()
+                R_all[refined.to(R.device)], t_all[refined.to(t.device)], ranking_all[refined] = R, t, ranking
+                R, t, ranking = R_all, t_all, ranking_all
             if p.refine_guard:  # a hypothesis the dense pass fits worse keeps its coarse pose
                 before = fit(hyp.R, hyp.t) if coarse_fit is None else coarse_fit
                 worse = before > ranking

@@ -439,3 +439,36 @@ def test_stages_are_validated():
     with pytest.raises(WaldoError, match="reads no prior"):
         preset("waldo-nonet").replace(**{"matcher.registration_prior": False, "matcher.prior_kernel": False})
     assert preset("waldo").pipeline.stages == "all" and preset("sam6d").pipeline.stages == "all"
+
+
+def test_dense_keep_within_refines_only_the_best_fitting_hypotheses(box_scene, monkeypatch):
+    import waldo.pipeline as pipeline
+
+    batches = []
+    original = pipeline.dense_logits_under_poses
+
+    def counting(net, obs, model, R, t, *args):
+        batches.append(len(R))
+        return original(net, obs, model, R, t, *args)
+
+    monkeypatch.setattr(pipeline, "dense_logits_under_poses", counting)
+    cfg = with_tiny_backbone(preset("waldo")).replace(**{"pipeline.dense_keep_within": 0.0})
+    full = WaldoEstimator(cfg, weights="random", seed=4).estimate(box_scene.observation, box_scene.model)
+    assert batches == [cfg.pipeline.hypotheses]  # 0 refines all K
+    batches.clear()
+    est = WaldoEstimator(cfg.replace(**{"pipeline.dense_keep_within": 1.0}), weights="random", seed=4)
+    result = est.estimate(box_scene.observation, box_scene.model)
+    # only the best-fitting hypothesis is refined; all K are still ranked, the others at their coarse pose
+    assert batches == [1] and isinstance(full, list) and len(result) == len(full) == cfg.pipeline.hypotheses
+    coarse = est.last_diagnostics.hypotheses
+    unrefined = [e for e in result if any(np.allclose(e.R_cam_obj, R, atol=1e-6) and np.allclose(e.t_cam_obj_mm, t, atol=1e-3) for R, t in coarse)]
+    assert len(unrefined) >= cfg.pipeline.hypotheses - 1
+    assert [e.score for e in result] == sorted((e.score for e in result), reverse=True)
+    with pytest.raises(WaldoError, match="dense_keep_within"):
+        preset("waldo").replace(**{"pipeline.dense_keep_within": 1.5})
+    # the confidence ranking refines all K (an unrefined hypothesis has no dense confidence)
+    batches.clear()
+    confidence = cfg.replace(**{"pipeline.dense_keep_within": 1.0, "pipeline.pose_ranking": "confidence", "pipeline.refine_guard": False})
+    assert len(WaldoEstimator(confidence, weights="random", seed=4).estimate(box_scene.observation, box_scene.model)) == len(full)
+    assert batches == [cfg.pipeline.hypotheses]
+    assert preset("waldo").pipeline.dense_keep_within == 0.9 and preset("sam6d").pipeline.dense_keep_within == 0.0
