@@ -20,7 +20,7 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--methods",
         help="comma-separated: waldo, sam6d, vit-ransac, fpfh-icp, waldo-icp, waldo-nonet (waldo without its network: "
-        "the registration prior's 3 runs ranked by waldo's score), waldo-noprior (waldo's network with the prior "
+        "the registration prior's runs ranked by waldo's score), waldo-noprior (waldo's network with the prior "
         "withheld), or package.module:Class; any may end in "
         "+verify (e.g. fpfh-icp+verify: its first 9 hypotheses re-ranked by waldo's Eq. 3 x depth-consistency score) "
         "or +verify-icp (ICP on the depth first)",

@@ -210,11 +210,10 @@ def protocol_lines(comparison: Mapping[str, Any], note: str = "") -> list[str]:
         "are no targets).",
         f"- Masks: {values('masks')} (ground-truth visible masks where gt); depth noise {values('depth_noise')}, "
         f"mask noise {values('mask_noise')}; {values('width')}x{values('height')} images.",
-        "- Tuning: nothing was tuned on these targets. Not every earlier choice was made on validation objects: "
-        "the registration prior's recipe and some of fpfh-icp's settings were chosen with test-split objects "
-        "among the data, and one preset change (the prior's fitted normals) was reverted after it lost on a "
-        "test-split set (docs/design-decisions.md); re-selecting them on the validation split is open work. "
-        "Since 0.2.0 the validation split (sim_scenes.objects, split='val') holds the selection objects.",
+        "- Tuning: nothing was tuned on these targets. fpfh-icp's settings and the registration prior (runs, recipe, "
+        "normals), first chosen with test-split objects among the data, were tuned again on the validation split "
+        "(objects 301-309, split='val') in 0.3.0: fpfh-icp runs 8 hypotheses and the prior 5 runs, the only knobs whose "
+        "paired interval lay above 0 (docs/design-decisions.md, \"Validation tuning of fpfh-icp and the prior\").",
         f"- Paired differences: {comparison['reference']} minus the row, on the same instances (folder + instance key), "
         "with 95 % stratified bootstrap intervals (2,000 resamples within each achieved decile); an interval "
         "containing 0 is a tie. Low-5: deciles 0-4 (0-50 % visible). Latency: median of the per-instance "
