@@ -24,6 +24,7 @@ __all__ = [
     "check_mask",
     "mask_bbox",
     "ellipse_mask",
+    "random_ellipses",
     "mask_dilate",
     "mask_to_bbox",
     "mask_line_split",
@@ -111,19 +112,29 @@ def mask_line_split(mask: np.ndarray, rng: np.random.Generator, min_keep_frac: f
     return out if out.any() else mask.copy()
 
 
-def mask_drop_regions(mask: np.ndarray, rng: np.random.Generator, max_count: int, max_radius_frac: float) -> np.ndarray:
-    """Remove 1..max_count random ellipses centred inside the mask (a subset; never emptied)."""
+def random_ellipses(mask: np.ndarray, rng: np.random.Generator, max_count: int, max_radius_frac: float) -> np.ndarray | None:
+    """1..max_count random filled ellipses centred on pixels of ``mask`` (semi-axes up to
+    ``max_radius_frac`` x the mask's bbox side), as a boolean image of the mask's shape; None when
+    the mask is empty or ``max_count`` < 1 (then nothing is drawn from ``rng``)."""
     mask = check_mask(mask)
     box = mask_bbox(mask)
     if box is None or max_count < 1:
-        return mask.copy()
+        return None
     size = max(box[2] - box[0] + 1, box[3] - box[1] + 1)
     rows, cols = np.nonzero(mask)
     n = int(rng.integers(1, max_count + 1))
     pick = rng.integers(0, rows.size, size=n)
     centres = np.stack([rows[pick], cols[pick]], axis=1)
     axes = rng.uniform(0.05, max(0.05, max_radius_frac), size=(n, 2)) * size
-    holes = ellipse_mask(mask.shape, centres, axes, rng.uniform(0.0, math.pi, size=n))
+    return ellipse_mask(mask.shape, centres, axes, rng.uniform(0.0, math.pi, size=n))
+
+
+def mask_drop_regions(mask: np.ndarray, rng: np.random.Generator, max_count: int, max_radius_frac: float) -> np.ndarray:
+    """Remove 1..max_count random ellipses centred inside the mask (a subset; never emptied)."""
+    mask = check_mask(mask)
+    holes = random_ellipses(mask, rng, max_count, max_radius_frac)
+    if holes is None:
+        return mask.copy()
     out = mask & ~holes
     return out if out.any() else mask.copy()
 

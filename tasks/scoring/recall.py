@@ -44,7 +44,7 @@ import math
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 import trimesh
@@ -656,10 +656,10 @@ def summarize(
             )
         )
     full = [d for d in per_decile if d.count > 0]
-    # a decile with targets has every AR set
-    uar_vsd = float(np.mean([float(d.ar_vsd or 0.0) for d in full]))
-    uar_mssd = float(np.mean([float(d.ar_mssd or 0.0) for d in full]))
-    uar_mspd = float(np.mean([float(d.ar_mspd or 0.0) for d in full]))
+    # a decile with targets has every AR set (the checker cannot see it through count > 0)
+    uar_vsd = float(np.mean([cast(float, d.ar_vsd) for d in full]))
+    uar_mssd = float(np.mean([cast(float, d.ar_mssd) for d in full]))
+    uar_mspd = float(np.mean([cast(float, d.ar_mspd) for d in full]))
     ar_vsd, ar_mssd, ar_mspd = float(vsd.mean()), float(mssd.mean()), float(mspd.mean())
     return PoseScores(
         preset=preset.name,

@@ -31,12 +31,11 @@ import numpy as np
 from waldo.errors import ConfigError, ModelError, ObservationError
 from waldo.mask_noise import (
     check_mask,
-    ellipse_mask,
-    mask_bbox,
     mask_dilate,
     mask_drop_regions,
     mask_line_split,
     mask_to_bbox,
+    random_ellipses,
 )
 from waldo.types import ObjectModel, Observation
 
@@ -325,17 +324,9 @@ def depth_ellipse_dropout(
     mask = check_mask(mask)
     if mask.shape != depth.shape:
         raise ObservationError(f"mask shape {mask.shape} differs from depth shape {depth.shape}")
-    box = mask_bbox(mask)
-    if box is None or max_count < 1:
+    holes = random_ellipses(mask, rng, max_count, max_radius_frac)
+    if holes is None:
         return depth.copy()
-    size = max(box[2] - box[0] + 1, box[3] - box[1] + 1)
-    rows, cols = np.nonzero(mask)
-    n = int(rng.integers(1, max_count + 1))
-    pick = rng.integers(0, rows.size, size=n)
-    centres = np.stack([rows[pick], cols[pick]], axis=1)
-    axes = rng.uniform(0.05, max(0.05, max_radius_frac), size=(n, 2)) * size
-    angles = rng.uniform(0.0, math.pi, size=n)
-    holes = ellipse_mask(depth.shape, centres, axes, angles)
     return np.where(holes, 0.0, depth).astype(depth.dtype)
 
 
