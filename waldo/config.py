@@ -205,6 +205,13 @@ class PipelineConfig:
     # refined, as the paper; the waldo preset's choice is _DENSE_KEEP). With the "confidence"
     # ranking all K are refined: an unrefined hypothesis has no dense confidence to rank by.
     dense_keep_within: float = 0.0
+    # The occlusion tokens in the depth check (fit_score "eq3_depth"): a posed model point behind
+    # the observed surface counts as contradicting with this weight times the network's
+    # P(visible) of it (the tokens of the pass ``visibility_pass`` names), instead of as neutral:
+    # a pose that hides surface the network sees loses. 0: every occluded point is neutral, as
+    # the paper's check has no tokens (validation: docs/design-decisions.md, "The occlusion tokens
+    # in the depth check").
+    consistency_tokens: float = 0.0
     # Depth refinement (the waldo-icp preset; BOP's depth-refinement track, waldo.depth_refinement):
     # point-to-plane ICP of the observed cloud onto the model from each final pose, then the ranking.
     depth_refinement: bool = False
@@ -438,6 +445,11 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError("pipeline.depth_refinement needs pipeline.pose_ranking='fit' (the refined poses are re-ranked by Eq. 3)")
     if p.refine_guard and p.pose_ranking != "fit":
         raise WaldoError("pipeline.refine_guard needs pipeline.pose_ranking='fit' (it compares Eq. 3 fits; unrefined poses have no dense confidence)")
+    if not (math.isfinite(p.consistency_tokens) and 0.0 <= p.consistency_tokens <= 1.0):
+        raise WaldoError(
+            f"pipeline.consistency_tokens={p.consistency_tokens!r} must be in [0, 1] (the weight of an occluded "
+            "point the network sees as visible; 0: occluded points are neutral)"
+        )
     if not 0.0 <= p.dense_keep_within <= 1.0:
         raise WaldoError(f"pipeline.dense_keep_within={p.dense_keep_within!r} must be in [0, 1] (a share of the best fit; 0: refine all)")
     if p.stages not in ("all", "prior_only", "network_only"):

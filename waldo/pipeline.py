@@ -374,6 +374,15 @@ class WaldoEstimator:
             d_m = select_dense(mdl.points, vis_m, n_dense, cfg, rng)
             dense_m = dense_set(self.net, mdl.points[d_m], mdl.normals[d_m], prepared.emb[:, d_m], cfg, rng, dev)
         timings["dense_sampling"] = time.perf_counter() - t0
+        if p.consistency_tokens > 0 and fit.with_depth:
+            # from here on the depth check reads the tokens: occluded surface the network sees
+            # counts against a pose (the fits computed so far did not, so they are made again)
+            if vis_m is None:
+                _, vis_m = visibility_from_coarse(
+                    tokens, obs.points[obs_ci], mdl.points[mdl_ci], obs.points, mdl.points, p.interpolation_k
+                )
+            fit.behind_weights = p.consistency_tokens * vis_m
+            coarse_fit = None
 
         R, t = hyp.R.to(dev), hyp.t.to(dev)
         refined = None  # with dense_keep_within: the hypotheses the dense pass refines (the rest keep their coarse pose)

@@ -12,6 +12,9 @@ camera could see there, those that agree with it:
   projected outside the image;
 * neutral: behind the observed surface by more than the tolerance (occluded: what the paper's
   occlusion tokens are for, so no evidence either way), or on a pixel without valid depth.
+  With ``behind_weights`` (the network's P(visible) of each model point times a weight), an
+  occluded point counts as that fraction of a contradiction: the pose hides surface the
+  network sees.
 
 The score is agree / (agree + contradict), 0 when nothing can be seen. Camera frame: OpenCV
 (x right, y down, z forward), p_cam = R p_model + t, depth in metres as ``Observation.depth_m``.
@@ -52,13 +55,15 @@ def depth_consistency(
     K: np.ndarray,
     mask: np.ndarray,
     tolerance_mm: float,
+    behind_weights: np.ndarray | None = None,
 ) -> np.ndarray:
     """Share of the seeable, camera-facing model points that agree with the depth map, per pose.
 
     R (H, 3, 3), t_mm (H, 3): poses in the camera frame. points_mm / normals (N, 3): model
     surface samples and outward normals in the model frame. depth_m (Hi, Wi) metres (0 or NaN:
     invalid), K (3, 3) OpenCV intrinsics, mask (Hi, Wi) bool: the target's visible mask.
-    Returns (H,) float64 in [0, 1].
+    behind_weights (N,) in [0, 1] or None: how much a point behind the observed surface counts as
+    a contradiction (None: not at all, the neutral case). Returns (H,) float64 in [0, 1].
     """
     R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
     t = np.asarray(t_mm, dtype=np.float64).reshape(-1, 3)
@@ -84,9 +89,16 @@ def depth_consistency(
     near = np.abs(z - z_obs) < tolerance_mm
     agree = valid & in_mask & near
     contradict = (valid & (z < z_obs - tolerance_mm)) | (valid & ~in_mask & near) | (facing & ~inside)
-    n_agree = agree.sum(axis=1)
-    seen = n_agree + contradict.sum(axis=1)
-    return np.where(seen > 0, n_agree / np.maximum(seen, 1), 0.0)
+    n_agree = agree.sum(axis=1).astype(np.float64)
+    n_contradict = contradict.sum(axis=1).astype(np.float64)
+    if behind_weights is not None:
+        w = np.asarray(behind_weights, dtype=np.float64).reshape(-1)
+        if w.shape != (pts.shape[0],) or not (np.isfinite(w).all() and (w >= 0).all() and (w <= 1).all()):
+            raise ValueError(f"depth_consistency: behind_weights must be ({pts.shape[0]},) values in [0, 1]; got shape {w.shape}")
+        behind = valid & (z > z_obs + tolerance_mm)
+        n_contradict = n_contradict + (behind * w[None]).sum(axis=1)
+    seen = n_agree + n_contradict
+    return np.where(seen > 0, n_agree / np.maximum(seen, 1e-12), 0.0)
 
 
 class PoseFit:
@@ -120,12 +132,14 @@ class PoseFit:
         mask: np.ndarray,
         tolerance_mm: float,
         with_depth: bool = True,
+        behind_weights: np.ndarray | None = None,
     ) -> None:
         self.obs_points, self.model_points, self.tree = obs_points, model_points, tree
         self.model_points_mm, self.model_normals = model_points_mm, model_normals
         self.centroid_mm, self.radius_mm = centroid_mm, radius_mm
         self.depth_m, self.K, self.mask, self.tolerance_mm = depth_m, K, mask, tolerance_mm
         self.with_depth = with_depth
+        self.behind_weights = behind_weights  # depth_consistency's: the occlusion tokens' vote, or None
 
     def to_normalised(self, R_cam_obj: np.ndarray, t_cam_obj_mm: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(H, 3, 3), (H, 3) camera-frame poses (mm) as float32 tensors in the normalised frame."""
@@ -140,6 +154,7 @@ class PoseFit:
         return depth_consistency(
             R.double().cpu().numpy(), t.double().cpu().numpy() * self.radius_mm + self.centroid_mm,
             self.model_points_mm, self.model_normals, self.depth_m, self.K, self.mask, self.tolerance_mm,
+            self.behind_weights,
         )
 
     def __call__(self, R: torch.Tensor, t: torch.Tensor, consistency: np.ndarray | None = None) -> torch.Tensor:

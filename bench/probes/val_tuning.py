@@ -19,6 +19,7 @@ targets)::
     waldo-bench scenes --split val --out runs/val_tune --deciles all --count 20 --seed 4242
     nice -n 10 python -m bench.probes.val_tuning --dataset runs/val_tune --grid fpfh-icp
     nice -n 10 python -m bench.probes.val_tuning --dataset runs/val_tune --grid prior
+    nice -n 10 python -m bench.probes.val_tuning --dataset runs/val_tune --grid tokens
 
 Each candidate's per-instance scores are kept in ``--out`` (default
 ``<dataset>/val_tuning_<grid>.json``), so an interrupted run resumes and a rerun only prints.
@@ -77,23 +78,36 @@ PRIOR_GRID: tuple[tuple[str, dict[str, Any]], ...] = (
     ("prior_normals=pca r=0.25", {"pipeline.prior_normals": "pca", "pipeline.prior_normal_radius": 0.25}),
 )
 
-GRIDS: dict[str, tuple[str, tuple[tuple[str, dict[str, Any]], ...]]] = {
-    "fpfh-icp": ("fpfh-icp", FPFH_ICP_GRID),
-    "prior": ("waldo", PRIOR_GRID),
+#: the occlusion tokens in the depth check (``pipeline.consistency_tokens``), from the waldo preset
+#: as it is (0: occluded points neutral)
+TOKENS_GRID: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("default", {}),
+    ("consistency_tokens=0.5", {"pipeline.consistency_tokens": 0.5}),
+    ("consistency_tokens=1", {"pipeline.consistency_tokens": 1.0}),
+)
+
+#: grid name -> (method, the settings its candidates start from, the candidates)
+GRIDS: dict[str, tuple[str, dict[str, Any], tuple[tuple[str, dict[str, Any]], ...]]] = {
+    "fpfh-icp": ("fpfh-icp", FPFH_ICP_START, FPFH_ICP_GRID),
+    "prior": ("waldo", PRIOR_START, PRIOR_GRID),
+    "tokens": ("waldo", {}, TOKENS_GRID),
 }
 
 
-def build_candidate(method: str, overrides: dict[str, Any]) -> Any:
-    """The estimator of one candidate: ``fpfh-icp`` at ``FPFH_ICP_START`` with ``FpfhIcpSettings`` fields replaced, or
-    the ``waldo`` preset (shipped weights) at ``PRIOR_START`` with dotted config fields replaced."""
+def build_candidate(method: str, overrides: dict[str, Any], start: dict[str, Any] | None = None) -> Any:
+    """The estimator of one candidate: ``fpfh-icp`` with ``FpfhIcpSettings`` fields replaced, or a
+    preset (shipped weights) with dotted config fields replaced, both from ``start`` (default: the
+    grid's start, ``FPFH_ICP_START`` / ``PRIOR_START``)."""
     if method == "fpfh-icp":
         from waldo.baselines.fpfh_icp import FpfhIcpEstimator, FpfhIcpSettings
 
-        return FpfhIcpEstimator(dataclasses.replace(FpfhIcpSettings(seed=SEED), **{**FPFH_ICP_START, **overrides}))
+        base = FPFH_ICP_START if start is None else start
+        return FpfhIcpEstimator(dataclasses.replace(FpfhIcpSettings(seed=SEED), **{**base, **overrides}))
     from waldo.config import preset
     from waldo.pipeline import WaldoEstimator
 
-    return WaldoEstimator(preset(method).replace(**{**PRIOR_START, **overrides}), seed=SEED)
+    base = PRIOR_START if start is None else start
+    return WaldoEstimator(preset(method).replace(**{**base, **overrides}), seed=SEED)
 
 
 def evaluate(dataset_dir: Path, estimator: Any, desc: str) -> dict[str, Any]:
@@ -157,7 +171,9 @@ def markdown(rows: Sequence[dict[str, Any]], grid: str) -> str:
     return "\n".join(lines)
 
 
-def run_grid(dataset_dir: Path, grid: str, out: Path, build: Callable[[str, dict[str, Any]], Any] = build_candidate) -> str:
+def run_grid(
+    dataset_dir: Path, grid: str, out: Path, build: Callable[[str, dict[str, Any], dict[str, Any]], Any] = build_candidate
+) -> str:
     """Evaluate every candidate of ``grid`` not yet in ``out`` (storing it there) and return the table."""
     from tasks.evaluation.splits import targets_in_test_split
 
@@ -167,12 +183,12 @@ def run_grid(dataset_dir: Path, grid: str, out: Path, build: Callable[[str, dict
             f"{dataset_dir}'s targets include test-split objects ({', '.join(found)}); tune on a validation "
             "dataset: waldo-bench scenes --split val --out runs/val_tune --deciles all --count 20 --seed 4242"
         )
-    method, candidates = GRIDS[grid]
+    method, start, candidates = GRIDS[grid]
     results: dict[str, Any] = json.loads(out.read_text()) if out.is_file() else {}
     for name, overrides in candidates:
         if name in results and results[name].get("overrides") == _jsonable(overrides):
             continue
-        results[name] = {"overrides": _jsonable(overrides), **evaluate(dataset_dir, build(method, overrides), f"{grid} {name}")}
+        results[name] = {"overrides": _jsonable(overrides), **evaluate(dataset_dir, build(method, overrides, start), f"{grid} {name}")}
         out.write_text(json.dumps(results))  # after every candidate, so an interrupted run resumes
     return markdown(compare(results, [name for name, _ in candidates]), grid)
 

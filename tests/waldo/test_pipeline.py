@@ -472,3 +472,29 @@ def test_dense_keep_within_refines_only_the_best_fitting_hypotheses(box_scene, m
     assert len(WaldoEstimator(confidence, weights="random", seed=4).estimate(box_scene.observation, box_scene.model)) == len(full)
     assert batches == [cfg.pipeline.hypotheses]
     assert preset("waldo").pipeline.dense_keep_within == 0.9 and preset("sam6d").pipeline.dense_keep_within == 0.0
+
+
+def test_consistency_tokens_make_the_depth_check_read_the_occlusion_tokens(box_scene, monkeypatch):
+    """With ``consistency_tokens`` the fits after the dense sampling read the network's P(visible)
+    of the model points (weighted) in the depth check; at 0 (both presets) it is never passed."""
+    import waldo.verification as verification
+
+    seen = []
+    original = verification.depth_consistency
+
+    def recording(*args, **kwargs):
+        seen.append(args[8] if len(args) > 8 else kwargs.get("behind_weights"))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(verification, "depth_consistency", recording)
+    cfg = with_tiny_backbone(preset("waldo"))
+    WaldoEstimator(cfg, weights="random", seed=4).estimate(box_scene.observation, box_scene.model)
+    assert seen and all(w is None for w in seen)
+    seen.clear()
+    est = WaldoEstimator(cfg.replace(**{"pipeline.consistency_tokens": 0.5}), weights="random", seed=4)
+    assert isinstance(est.estimate(box_scene.observation, box_scene.model), list)
+    weighted = [w for w in seen if w is not None]
+    assert weighted and all(0.0 <= w.min() and w.max() <= 0.5 for w in weighted)
+    with pytest.raises(WaldoError, match="consistency_tokens"):
+        preset("waldo").replace(**{"pipeline.consistency_tokens": 2.0})
+    assert preset("waldo").pipeline.consistency_tokens == 0.0 and preset("sam6d").pipeline.consistency_tokens == 0.0

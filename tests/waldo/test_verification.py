@@ -69,3 +69,24 @@ def test_back_faces_outside_the_image_and_invalid_depth():
 def test_tolerance_is_five_percent_of_the_diameter_at_least_five_mm():
     assert consistency_tolerance_mm(40.0) == 5.0
     assert consistency_tolerance_mm(300.0) == pytest.approx(15.0)
+
+
+def test_occluded_surface_the_network_sees_counts_against_the_pose():
+    """behind_weights (the occlusion tokens' P(visible) x a weight): occluded points count as that
+    fraction of a contradiction; zero weights are the plain check."""
+    depth, mask = _scene(occluded_left=True)
+    pts, nrm = _plate()
+    tol = consistency_tolerance_mm(141.0)
+
+    def score(weights):
+        return depth_consistency(_FLIP[None], _T[None], pts, nrm, depth, _K, mask, tol, weights)[0]
+
+    plain = score(None)
+    assert plain > 0.95 and score(np.zeros(len(pts))) == pytest.approx(plain)
+    hidden = (pts[:, 0] < 0)  # the left half lies behind the occluder: neutral in the plain check
+    seen_as_visible = score(hidden.astype(float))  # the network says every hidden point is visible
+    n_agree = (~hidden & (pts[:, 0] > 0)).sum()
+    assert seen_as_visible < 0.7 and seen_as_visible == pytest.approx(n_agree / (n_agree + hidden.sum()), abs=0.05)
+    assert plain > score(0.5 * hidden) > seen_as_visible
+    with pytest.raises(ValueError, match="behind_weights"):
+        score(np.full(len(pts), 1.5))
