@@ -10,4 +10,4 @@ heavy ones happen inside the functions that need them.
 __all__ = ["BENCHMARKS"]
 
 #: ``waldo-bench bench`` subcommand names, each a module of this package, in the order ``--help`` lists them.
-BENCHMARKS: tuple[str, ...] = ("estimator", "methods", "scenes", "scoring", "envs", "sweep", "detect")
+BENCHMARKS: tuple[str, ...] = ("estimator", "methods", "scenes", "scoring", "envs", "sweep", "detect", "train")

@@ -7,6 +7,7 @@
     waldo-bench bench envs [--oracle]                                      # environment speed, oracle picks
     waldo-bench bench sweep executors|memory|levels                        # sweep execution
     waldo-bench bench detect --dataset DIR                                 # detector speed per image
+    waldo-bench bench train [--recipes A,B] [--threads 1,2] [--profile]    # training samples per second
 
 ``waldo-bench bench NAME --help`` lists a benchmark's options. Each prints its numbers on this
 machine; on a shared machine see CONTRIBUTING.md on timings.
@@ -23,7 +24,7 @@ __all__ = ["register"]
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``bench`` subcommand, with one subcommand per entry of ``bench.BENCHMARKS``."""
     parser = subparsers.add_parser(
-        "bench", help="benchmarks: estimator latency, methods side by side, scenes, scoring, envs, sweep, detector",
+        "bench", help="benchmarks: estimator latency, methods side by side, scenes, scoring, envs, sweep, detector, training",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     benches = parser.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")

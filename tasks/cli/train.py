@@ -80,6 +80,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="samples drawn from one generated scene (default 1; the shipped weights used 2)",
     )
     parser.add_argument(
+        "--echo", type=int, default=1, metavar="E",
+        help="data echoing: steps one augmented observation and its registration prior serve, with fresh point "
+        "draws, template views and dense start (default 1: none; waldo/train/README.md, 'Throughput')",
+    )
+    parser.add_argument(
+        "--depth-noise", type=float, default=0.0, metavar="MAX",
+        help="train on the benchmark's depth sensor: each scene's depth through sim_scenes' DepthNoiseModel at a level "
+        "drawn in [0, MAX] (default 0: exact depth; 1 = the default sensor)",
+    )
+    parser.add_argument(
+        "--mask-noise", type=float, default=0.0, metavar="MAX",
+        help="train on imperfect masks: each instance's visible mask through waldo.mask_noise.corrupt_mask at a "
+        "severity drawn in [0, MAX] (default 0; at most 1), under the augmentations",
+    )
+    parser.add_argument(
         "--withhold-prior", type=float, default=0.0, metavar="P",
         help="share of samples trained without their registration prior, as the estimator's prior-free coarse pass sees them (default 0)",
     )
@@ -159,6 +174,8 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--steps {args.steps}: pass the total number of steps to reach")
     if args.batch < 1:
         raise ConfigError(f"--batch {args.batch}: pass at least 1 instance per step")
+    if args.echo < 1:
+        raise ConfigError(f"--echo {args.echo}: pass 1 (no echoing) or more steps per augmented observation")
     if args.workers < 0:
         raise ConfigError(f"--workers {args.workers}: pass 0 (in-process) or more")
     if args.procedural < 0:
@@ -188,12 +205,13 @@ def _run(args: argparse.Namespace) -> int:
     cache = args.cache_dir or default_cache_dir()
     objects = tuple(n.strip() for n in args.objects.split(",") if n.strip()) if args.objects else None
     world_args = (args.seed, str(cache), args.procedural, args.width, args.height, objects)
-    world = make_sim_world(*world_args)
+    noise = cfg.data.sensor_depth_noise_max, cfg.data.sensor_mask_noise_max
+    world = make_sim_world(*world_args, depth_noise_max=noise[0], mask_noise_max=noise[1])
     world.prepare_all(progress=not args.no_progress)
     recipe = world.describe()
     del world  # the data workers build their own; templates are now cached on disk
     result = train(
-        functools.partial(make_sim_world, *world_args),
+        functools.partial(make_sim_world, *world_args, depth_noise_max=noise[0], mask_noise_max=noise[1]),
         args.out,
         cfg,
         waldo_cfg,
@@ -221,7 +239,8 @@ def _data_config(args: argparse.Namespace) -> Any:
     from waldo.train.data import DataConfig
 
     return DataConfig(batch_size=args.batch, n_template_pairs=args.template_pairs, frames_reuse=args.frames_reuse,
-                      p_withhold_prior=args.withhold_prior)
+                      p_withhold_prior=args.withhold_prior, echo=args.echo,
+                      sensor_depth_noise_max=args.depth_noise, sensor_mask_noise_max=args.mask_noise)
 
 
 def _ship(weights: Path, preset_name: str, target: Path | None = None) -> Path:

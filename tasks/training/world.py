@@ -30,6 +30,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+#: the first seed word after the world seed of the sensor's draws (the scene's own is 11)
+SENSOR_STREAM = 13
+
 #: Occlusion bands of the training scenes: frame i asks for band i % 10, so every decile is equally common.
 DECILE_BANDS: tuple[tuple[float, float], ...] = tuple((i / 10, (i + 1) / 10) for i in range(10))
 
@@ -48,6 +51,13 @@ class SimTrainingWorld:
     Templates are prepared once per object and cached on disk (``waldo.templates``); at most
     ``model_cache`` prepared models (~6 MB each) are kept in memory, and each asset's
     full-resolution mesh is released once its model is prepared (HOPE textures are ~200 MB).
+
+    The benchmark's sensor (``depth_noise_max``, ``mask_noise_max`` > 0): frame ``i``'s depth goes
+    through ``sim_scenes.depth_noise.DepthNoiseModel`` at a level drawn uniformly in
+    ``[0, depth_noise_max]``, and each instance's visible mask through ``waldo.mask_noise.corrupt_mask``
+    at a severity drawn uniformly in ``[0, mask_noise_max]`` per instance, as the sensor cells of a
+    sweep deliver them (``tasks.evaluation.sensor``), from generators of (seed, i) of their own; the
+    ground truth (poses, ``visib_fract``) stays exact. At 0 (the default) frames are unchanged.
     """
 
     def __init__(
@@ -60,6 +70,8 @@ class SimTrainingWorld:
         objects: tuple[str, ...] | None = None,
         model_cache: int = 128,
         split: str = "train",
+        depth_noise_max: float = 0.0,
+        mask_noise_max: float = 0.0,
     ) -> None:
         from sim_scenes.mesh_render import MeshRenderer
         from sim_scenes.objects import SPLITS, ObjectLibrary
@@ -68,6 +80,12 @@ class SimTrainingWorld:
 
         self.seed = int(seed)
         self.cache_dir = Path(cache_dir)
+        if not (np.isfinite(depth_noise_max) and depth_noise_max >= 0):
+            raise ValueError(f"depth_noise_max={depth_noise_max!r}: pass a depth-noise level >= 0 (1 = the default sensor)")
+        if not (np.isfinite(mask_noise_max) and 0 <= mask_noise_max <= 1):
+            raise ValueError(f"mask_noise_max={mask_noise_max!r}: pass a mask-noise severity in [0, 1]")
+        self.depth_noise_max = float(depth_noise_max)
+        self.mask_noise_max = float(mask_noise_max)
         # with the validation objects, so asking to train on one is refused by name; its train split
         # (and so the training world) is the default library's
         default = ObjectLibrary.default(validation=True)
@@ -120,10 +138,31 @@ class SimTrainingWorld:
             self._base, targets=(target.name,), visibility=band, seed=scene_seed, distractors=distractors, occluders=occluders
         )
         try:
-            return self._generator.generate(config)
+            frame = self._generator.generate(config)
         except OcclusionRequestError:
             log.debug("frame %d: band %s not met for %s; using an unconstrained scene", index, band, target.name)
-            return self._generator.generate(dataclasses.replace(config, visibility=None))
+            frame = self._generator.generate(dataclasses.replace(config, visibility=None))
+        return self._through_sensor(frame, index)
+
+    def _through_sensor(self, frame: Any, index: int) -> Any:
+        """``frame`` as the benchmark's sensor delivers it (see the class docstring)."""
+        if self.depth_noise_max == 0 and self.mask_noise_max == 0:
+            return frame
+        from sim_scenes.depth_noise import DepthNoiseModel, apply_depth_noise
+        from waldo.mask_noise import corrupt_mask
+
+        rng = np.random.default_rng([self.seed, SENSOR_STREAM, index])
+        depth = frame.depth_m
+        if self.depth_noise_max > 0:
+            level = float(rng.uniform(0.0, self.depth_noise_max))
+            depth = apply_depth_noise(depth, DepthNoiseModel().at_level(level), rng)
+        instances = frame.instances
+        if self.mask_noise_max > 0:
+            instances = tuple(
+                dataclasses.replace(inst, mask_visib=corrupt_mask(inst.mask_visib, rng, float(rng.uniform(0.0, self.mask_noise_max))))
+                for inst in frame.instances
+            )
+        return dataclasses.replace(frame, depth_m=depth, instances=instances)
 
     def object_model(self, obj_id: int) -> Any:
         from waldo.templates import prepare_object_model
@@ -171,6 +210,7 @@ class SimTrainingWorld:
             "procedural_shapes": len(self._procedural_symmetries),
             "occlusion_bands": [list(b) for b in DECILE_BANDS],
             "image_size": [self._base.width, self._base.height],
+            "sensor": {"depth_noise_max": self.depth_noise_max, "mask_noise_max": self.mask_noise_max},
             "validation_sets": {
                 name: {"split": split, "world_seed": VALIDATION_SEEDS[name]}
                 | ({} if split == "train" else {"objects": library.names(split=split)})
@@ -181,10 +221,13 @@ class SimTrainingWorld:
 
 def make_sim_world(
     seed: int, cache_dir: str, n_procedural: int, width: int, height: int, objects: tuple[str, ...] | None = None,
-    split: str = "train",
+    split: str = "train", depth_noise_max: float = 0.0, mask_noise_max: float = 0.0,
 ) -> SimTrainingWorld:
     """Module-level factory so worker processes can build their own world (renderers do not pickle)."""
-    return SimTrainingWorld(seed, cache_dir, n_procedural, width, height, objects, split=split)
+    return SimTrainingWorld(
+        seed, cache_dir, n_procedural, width, height, objects, split=split,
+        depth_noise_max=depth_noise_max, mask_noise_max=mask_noise_max,
+    )
 
 
 #: World seeds of the two fixed validation sets (never a training seed's scenes).

@@ -96,3 +96,43 @@ def test_withheld_priors_are_drawn_per_sample_and_leave_the_rest_alone(world):
             assert np.array_equal(x.obs.points, y.obs.points) and np.array_equal(x.model.points, y.model.points)
     with pytest.raises(ConfigError, match="p_withhold_prior"):
         DataConfig(p_withhold_prior=1.5)
+
+
+ECHO = DataConfig(batch_size=3, n_template_pairs=2, frames_reuse=2, echo=2)
+
+
+def _prior_in_camera_mm(sample):
+    """The sample's prior as a camera-frame translation (mm): the same wherever its cloud is centred."""
+    return np.asarray(sample.prior.t) * sample.obs.radius_mm + sample.obs.centroid_mm
+
+
+def test_echoed_steps_share_the_upstream_half_and_draw_the_rest_afresh(cache, world):
+    from waldo.train.data import EchoCache
+
+    cfg, aug = tiny_config(), AugmentConfig.preset("waldo")
+    bases = EchoCache(2 * ECHO.batch_size)
+    first, second, third = (make_batch(world, k, 0, cfg, ECHO, aug, bases) for k in (4, 5, 6))
+    assert first.augmentations == second.augmentations and np.array_equal(first.visib_fract, second.visib_fract)
+    for x, y in zip(first.samples, second.samples, strict=True):
+        assert x.obj_id == y.obj_id and np.array_equal(x.obs.crop, y.obs.crop)  # one augmented observation
+        assert not np.array_equal(x.obs.points, y.obs.points)  # a fresh point draw
+        assert np.allclose(x.R_gt, y.R_gt) and np.allclose(x.t_gt * x.obs.radius_mm + x.obs.centroid_mm,
+                                                           y.t_gt * y.obs.radius_mm + y.obs.centroid_mm)
+        assert x.prior is not None and y.prior is not None and x.prior.found == y.prior.found
+        if x.prior.found:  # the prior's pose carried over exactly, re-expressed about the new centroid
+            assert np.array_equal(x.prior.R, y.prior.R)
+            assert np.allclose(_prior_in_camera_mm(x), _prior_in_camera_mm(y), atol=1e-6)
+    assert not np.array_equal(first.init_R, second.init_R)
+    assert not all(np.array_equal(x.obs.crop, z.obs.crop) for x, z in zip(first.samples, third.samples, strict=True))
+    # a pure function of (seed, step): no cache, or another process, gives the same batch
+    _same(second, make_batch(world, 5, 0, cfg, ECHO, aug))
+    with BatchStream(tiny_world_factory(cache), 0, cfg, ECHO, aug, start_step=5, workers=1, prefetch=1) as stream:
+        _same(stream.next(), second)
+
+
+def test_echo_one_is_the_plain_stream_and_echo_must_be_positive(world):
+    cfg, aug = tiny_config(), AugmentConfig.preset("waldo")
+    _same(make_batch(world, 3, 0, cfg, DataConfig(batch_size=3, n_template_pairs=2, frames_reuse=2, echo=1), aug),
+          make_batch(world, 3, 0, cfg, DATA, aug))
+    with pytest.raises(ConfigError, match="echo"):
+        DataConfig(echo=0)

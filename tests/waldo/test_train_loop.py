@@ -244,3 +244,34 @@ def test_dense_phase_changes_only_the_dense_stage(world_factory, full_run, tmp_p
     assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("dense."))
     curves = read_curves(fork / "curves.csv")
     assert np.isnan(curves["loss_coarse"][curves["step"] >= 3]).all() and np.isfinite(curves["loss_dense"]).all()
+
+
+def test_an_echoed_frozen_backbone_run_resumes_exactly(world_factory, tmp_path):
+    """Echoed samples (with the observed crops' feature maps reused under a frozen backbone) are
+    still a pure function of (seed, step): an interrupted run resumes to the same network."""
+    def cfg(steps):
+        return dataclasses.replace(_cfg(steps, freeze_backbone=True), data=DataConfig(batch_size=2, n_template_pairs=2, echo=2))
+
+    full, part = tmp_path / "full", tmp_path / "part"
+    train(world_factory, full, cfg(3), tiny_config(), progress=False)
+    train(world_factory, part, cfg(1), tiny_config(), progress=False)  # stops inside an echo chunk
+    train(world_factory, part, cfg(3), tiny_config(), resume=True, progress=False)
+    a, b = _state(full / "checkpoint.pt"), _state(part / "checkpoint.pt")
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    assert json.loads((full / "run.json").read_text())["train_config"]["data"]["echo"] == 2
+
+
+def test_a_run_from_before_a_new_setting_resumes_at_its_default(world_factory, full_run, tmp_path):
+    import shutil
+
+    out = tmp_path / "old"
+    shutil.copytree(full_run[0], out)
+    state = _state(out / "checkpoint.pt")
+    del state["train_config"]["data"]["echo"]  # a checkpoint written before data echoing existed
+    torch.save(state, out / "checkpoint.pt")
+    train(world_factory, out, _cfg(4), tiny_config(), resume=True, progress=False)
+    assert _state(out / "checkpoint.pt")["step"] == 4
+    with pytest.raises(ConfigError, match=r"data\.echo: 1 -> 2"):
+        echoed = dataclasses.replace(_cfg(5), data=DataConfig(batch_size=2, n_template_pairs=2, echo=2))
+        train(world_factory, out, echoed, tiny_config(), resume=True, progress=False)

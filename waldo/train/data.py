@@ -13,6 +13,17 @@ samples with different augmentations and targets) and the generator
 ``default_rng([seed, k, i])``. Worker processes may therefore compute any step in any order:
 the stream is identical with 0, 1 or more workers and after a resume.
 
+Data echoing (``echo`` > 1; Choi et al. 2019, "Faster neural network training with data
+echoing"): a sample's upstream half, the costly one (the scene, the augmented observation and its
+registration prior, ~0.5 CPU-s), is made once and serves ``echo`` consecutive steps in the same
+batch slot: slot ``i`` of step ``k`` reads base ``(k // echo) * B + i``, a pure function of
+(seed, base index) drawn with ``default_rng([seed, ECHO_STREAM, base])``, while the downstream half
+is fresh every step from ``default_rng([seed, k, i])``: the point draws, the template views, the
+prior's withholding and the dense stage's start. The prior's pose is carried over to the fresh
+point draw exactly (its translation re-expressed about the new centroid). Under a frozen backbone
+the observed crop is the base's, so its feature map is computed once per base as well
+(``waldo.train.loop``). ``echo = 1`` is the stream above, unchanged.
+
 Per sample: pick an instance (the frame's occlusion target with probability ``p_target``,
 else any instance with enough visible pixels), apply the image augmentations
 (``waldo.augment``), choose template views (``n_template_pairs`` opposing pairs, each keeping
@@ -38,7 +49,7 @@ import numpy as np
 
 from waldo.config import WaldoConfig
 from waldo.errors import ConfigError, WaldoError
-from waldo.prior import NO_PRIOR
+from waldo.prior import NO_PRIOR, RegistrationPrior
 from waldo.train.augment import (
     AugmentConfig,
     augment_observation,
@@ -58,12 +69,17 @@ __all__ = [
     "make_batch",
     "BatchStream",
     "FALLBACK_STRIDE",
+    "ECHO_STREAM",
+    "EchoBase",
+    "EchoCache",
 ]
 
 logger = logging.getLogger(__name__)
 
 #: Frame index offset for a replacement frame when a frame has no usable instance.
 FALLBACK_STRIDE = 1 << 40
+#: the first seed word of the echoed bases' generators (no (step, slot) pair of a run reaches it)
+ECHO_STREAM = 1 << 62
 
 
 @dataclass(frozen=True)
@@ -83,10 +99,22 @@ class DataConfig:
     # estimator's prior-free coarse pass and where the prior fails); 0 draws nothing, so batches of
     # earlier runs are unchanged
     p_withhold_prior: float = 0.0
+    # data echoing: consecutive steps one augmented observation and its registration prior serve
+    # in the same batch slot, with fresh point draws, template views and dense start (1: none)
+    echo: int = 1
+    # the benchmark's sensor on the training frames: depth-noise levels drawn in [0, max] and mask
+    # corruption severities in [0, max] (tasks.training.SimTrainingWorld applies them: waldo has no
+    # simulator); kept here so that the run records them and a resume with other values is refused
+    sensor_depth_noise_max: float = 0.0
+    sensor_mask_noise_max: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.batch_size < 1 or self.frames_reuse < 1 or self.max_attempts < 1:
-            raise ConfigError("DataConfig.batch_size, frames_reuse and max_attempts must be >= 1")
+        if not (math.isfinite(self.sensor_depth_noise_max) and self.sensor_depth_noise_max >= 0):
+            raise ConfigError(f"DataConfig.sensor_depth_noise_max={self.sensor_depth_noise_max}; pass a level >= 0 (1 = the default sensor)")
+        if not (math.isfinite(self.sensor_mask_noise_max) and 0 <= self.sensor_mask_noise_max <= 1):
+            raise ConfigError(f"DataConfig.sensor_mask_noise_max={self.sensor_mask_noise_max}; pass a severity in [0, 1]")
+        if self.batch_size < 1 or self.frames_reuse < 1 or self.max_attempts < 1 or self.echo < 1:
+            raise ConfigError("DataConfig.batch_size, frames_reuse, max_attempts and echo must be >= 1")
         if not 0.0 <= self.p_target <= 1.0:
             raise ConfigError(f"DataConfig.p_target={self.p_target}; pass a probability in [0, 1]")
         if not 0.0 <= self.p_withhold_prior <= 1.0:
@@ -192,16 +220,124 @@ def _one_sample(
     return None
 
 
+@dataclass(frozen=True)
+class EchoBase:
+    """The upstream half of echoed samples: the augmented observation of one instance, its GT pose
+    (camera frame, mm), and its registration prior with the centroid and radius (mm) of the cloud
+    it was computed on (None: the network reads no prior)."""
+
+    observation: Observation
+    R_cam_obj: np.ndarray
+    t_cam_obj_mm: np.ndarray
+    visib_fract: float
+    applied: tuple[str, ...]
+    prior: RegistrationPrior | None
+    centroid_mm: np.ndarray
+    radius_mm: float
+
+
+class EchoCache:
+    """Bounded LRU of echo bases by base index (one stream's: seed and settings fixed)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._bases: OrderedDict[int, EchoBase] = OrderedDict()
+
+    def get(self, index: int, compute: Callable[[], EchoBase]) -> EchoBase:
+        if index in self._bases:
+            self._bases.move_to_end(index)
+            return self._bases[index]
+        base = compute()
+        self._bases[index] = base
+        while len(self._bases) > self.size:
+            self._bases.popitem(last=False)
+        return base
+
+
+def _echo_base(
+    world: TrainingWorld, base: int, seed: int, waldo_cfg: WaldoConfig, data_cfg: DataConfig, aug_cfg: AugmentConfig
+) -> EchoBase:
+    """Base ``base``'s upstream half: instance choice, augmentation and prior as ``_one_sample``
+    makes them, from its own generator; the same replacement frames when a frame has nothing usable."""
+    rng = np.random.default_rng([seed, ECHO_STREAM, base])
+    for attempt in range(data_cfg.max_attempts):
+        frame = world.frame(base // data_cfg.frames_reuse + attempt * FALLBACK_STRIDE)
+        for inst_index in _candidates(frame, rng, data_cfg.p_target, data_cfg.min_visible_px):
+            inst = frame.instances[inst_index]
+            obs = Observation(
+                rgb=np.asarray(frame.rgb), depth_m=np.asarray(frame.depth_m, dtype=np.float32), K=np.asarray(frame.K),
+                mask=np.asarray(inst.mask_visib, dtype=bool), obj_id=int(inst.obj_id),
+            )
+            model = world.object_model(int(inst.obj_id))
+            views = select_views(opposing_view_pairs(template_view_dirs(model)), rng, aug_cfg.p_view_single, data_cfg.n_template_pairs)
+            aug = augment_observation(obs, inst.R_cam_obj, inst.t_cam_obj_mm, aug_cfg, rng)
+            candidates = ((aug.observation, aug.R_cam_obj, aug.t_cam_obj_mm, aug.applied), (obs, inst.R_cam_obj, inst.t_cam_obj_mm, ()))
+            for observation, R, t, applied in candidates:  # the clean observation when the augmentation removed every point
+                sample = build_training_sample(observation, model, R, t, waldo_cfg, rng, views)
+                if sample is not None:
+                    return EchoBase(
+                        observation=observation, R_cam_obj=np.asarray(R), t_cam_obj_mm=np.asarray(t),
+                        visib_fract=float(inst.visib_fract), applied=applied, prior=sample.prior,
+                        centroid_mm=sample.obs.centroid_mm, radius_mm=float(sample.obs.radius_mm),
+                    )
+    raise WaldoError(
+        f"echo base {base}: {data_cfg.max_attempts} frames in a row had no instance with >= "
+        f"{data_cfg.min_visible_px} visible pixels and valid depth; check the scene settings"
+    )
+
+
+def _moved_prior(base: EchoBase, centroid_mm: np.ndarray) -> RegistrationPrior | None:
+    """The base's prior in the normalised frame of a cloud centred on ``centroid_mm`` (same radius)."""
+    prior = base.prior
+    if prior is None or not prior.found:
+        return prior
+    shift = (np.asarray(base.centroid_mm, dtype=np.float64) - np.asarray(centroid_mm, dtype=np.float64)) / base.radius_mm
+    return dataclasses.replace(prior, t=np.asarray(prior.t, dtype=np.float64) + shift)
+
+
+def _echoed_sample(
+    world: TrainingWorld, base: EchoBase, rng: np.random.Generator, waldo_cfg: WaldoConfig, data_cfg: DataConfig,
+    aug_cfg: AugmentConfig,
+) -> tuple[TrainingSample, np.ndarray, np.ndarray, np.ndarray, float, tuple[str, ...]]:
+    """A fresh downstream half on ``base``: point draws, template views, withholding, dense start."""
+    obj_id = int(base.observation.obj_id)
+    model = world.object_model(obj_id)
+    views = select_views(opposing_view_pairs(template_view_dirs(model)), rng, aug_cfg.p_view_single, data_cfg.n_template_pairs)
+    sample = build_training_sample(
+        base.observation, model, base.R_cam_obj, base.t_cam_obj_mm, waldo_cfg, rng, views,
+        prior_from=lambda cloud: _moved_prior(base, cloud.centroid_mm),
+    )
+    if sample is None:  # unreachable: the base's observation gave a sample, and draws cannot empty it
+        raise WaldoError(f"an echoed sample of object {obj_id} has no observed points; report this with the seed")
+    if data_cfg.p_withhold_prior > 0 and sample.prior is not None and rng.random() < data_cfg.p_withhold_prior:
+        sample = dataclasses.replace(sample, prior=NO_PRIOR)
+    discrete, continuous = world.symmetries(obj_id)
+    sym = symmetry_transforms(discrete, continuous, model.radius_mm)
+    R0, t0 = noisy_pose(
+        sample.R_gt, sample.t_gt, rng, data_cfg.init_rot_sigma_deg, data_cfg.init_rot_max_deg, data_cfg.init_t_sigma
+    )
+    return sample, R0, t0, sym, base.visib_fract, base.applied
+
+
 def make_batch(
-    world: TrainingWorld, step: int, seed: int, waldo_cfg: WaldoConfig, data_cfg: DataConfig, aug_cfg: AugmentConfig
+    world: TrainingWorld, step: int, seed: int, waldo_cfg: WaldoConfig, data_cfg: DataConfig, aug_cfg: AugmentConfig,
+    echo_cache: EchoCache | None = None,
 ) -> TrainBatch:
-    """The batch of ``step``: a pure function of (seed, step) and the world's frames."""
+    """The batch of ``step``: a pure function of (seed, step) and the world's frames. With
+    ``data_cfg.echo`` > 1 the echoed bases are kept in ``echo_cache`` (they are the same whichever
+    process computes them, so a missing cache only costs time)."""
     B = data_cfg.batch_size
     out = []
     for i in range(B):
         n = step * B + i
         rng = np.random.default_rng([seed, step, i])
         result = None
+        if data_cfg.echo > 1:
+            b = (step // data_cfg.echo) * B + i
+            cache = echo_cache if echo_cache is not None else EchoCache(1)
+            base = cache.get(b, lambda b=b: _echo_base(world, b, seed, waldo_cfg, data_cfg, aug_cfg))  # type: ignore[misc]
+            out.append(_echoed_sample(world, base, rng, waldo_cfg, data_cfg, aug_cfg))
+            continue
         for attempt in range(data_cfg.max_attempts):
             result = _one_sample(world, n // data_cfg.frames_reuse + attempt * FALLBACK_STRIDE, rng, waldo_cfg, data_cfg, aug_cfg)
             if result is not None:
@@ -254,6 +390,7 @@ class _FrameCache:
 
 # Worker-process state: one world per process, built by the factory passed at start-up.
 _WORKER_WORLD: _FrameCache | None = None
+_WORKER_ECHO: EchoCache | None = None
 
 
 def _exit_with_parent(parent_pid: int, poll_s: float = 2.0) -> None:
@@ -271,8 +408,8 @@ def _exit_with_parent(parent_pid: int, poll_s: float = 2.0) -> None:
     threading.Thread(target=watch, name="exit-with-trainer", daemon=True).start()
 
 
-def _init_worker(world_factory: Callable[[], TrainingWorld], cache_size: int, threads: int) -> None:
-    global _WORKER_WORLD
+def _init_worker(world_factory: Callable[[], TrainingWorld], cache_size: int, threads: int, echo_size: int = 1) -> None:
+    global _WORKER_WORLD, _WORKER_ECHO
     import os
 
     import torch
@@ -280,12 +417,13 @@ def _init_worker(world_factory: Callable[[], TrainingWorld], cache_size: int, th
     _exit_with_parent(os.getppid())
     torch.set_num_threads(threads)  # the trainer owns the other cores
     _WORKER_WORLD = _FrameCache(world_factory(), cache_size)
+    _WORKER_ECHO = EchoCache(echo_size)
 
 
 def _worker_batch(step: int, seed: int, waldo_cfg: WaldoConfig, data_cfg: DataConfig, aug_cfg: AugmentConfig) -> TrainBatch:
     if _WORKER_WORLD is None:
         raise WaldoError("training data worker was not initialised")
-    return make_batch(_WORKER_WORLD, step, seed, waldo_cfg, data_cfg, aug_cfg)
+    return make_batch(_WORKER_WORLD, step, seed, waldo_cfg, data_cfg, aug_cfg, _WORKER_ECHO)
 
 
 class BatchStream:
@@ -317,6 +455,9 @@ class BatchStream:
         self._prefetch = prefetch * max(workers, 1)
         self._pool: ProcessPoolExecutor | None = None
         self._local: _FrameCache | None = None
+        # the bases of this echo chunk and of the next (prefetched steps cross into it)
+        echo_size = 2 * data_cfg.batch_size
+        self._echo = EchoCache(echo_size)
         if workers == 0:
             self._local = _FrameCache(world_factory(), frame_cache)
         else:
@@ -324,7 +465,7 @@ class BatchStream:
                 max_workers=workers,
                 mp_context=multiprocessing.get_context("spawn"),  # no forked GL/torch state
                 initializer=_init_worker,
-                initargs=(world_factory, frame_cache, 1),
+                initargs=(world_factory, frame_cache, 1, echo_size),
             )
 
     def _fill(self) -> None:
@@ -339,7 +480,7 @@ class BatchStream:
         step = self._next_step
         if self._local is not None:
             self._next_step += 1
-            return make_batch(self._local, step, *self._args)
+            return make_batch(self._local, step, *self._args, echo_cache=self._echo)
         self._fill()
         future = self._pending.pop(step)
         self._next_step += 1

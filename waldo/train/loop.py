@@ -189,16 +189,19 @@ def train_step(
     cfg: TrainConfig,
     device: torch.device,
     template_cache: TemplateFeatureCache | None = None,
+    obs_cache: TemplateFeatureCache | None = None,
 ) -> LossBreakdown:
     """One optimisation step on ``batch``: forward every block, Eq. 9 loss, clipped AdamW update.
-    ``template_cache``: feature maps of template crops (used when the backbone is frozen)."""
+    ``template_cache`` / ``obs_cache``: feature maps of template / observed crops (used when the
+    backbone is frozen; observed crops repeat only when samples are echoed)."""
     net.train()
     if cfg.freeze_backbone:
         net.backbone.eval()
     rng = np.random.default_rng([cfg.seed, 7, batch.step])  # point sampling inside the forward
     samples = list(batch.samples)
     out = forward_train(
-        net, samples, batch.init_R, batch.init_t, waldo_cfg, rng, device, template_cache, with_dense=cfg.stages != "coarse"
+        net, samples, batch.init_R, batch.init_t, waldo_cfg, rng, device, template_cache, with_dense=cfg.stages != "coarse",
+        obs_cache=obs_cache,
     )
 
     def idx(a: np.ndarray) -> torch.Tensor:
@@ -221,6 +224,17 @@ def train_step(
     torch.nn.utils.clip_grad_norm_([p for p in net.parameters() if p.requires_grad], cfg.grad_clip)
     optimizer.step()
     return loss
+
+
+def _fill_missing(saved: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """``saved`` with the keys only ``defaults`` has (at any depth) taken from it."""
+    out = dict(saved)
+    for key, value in defaults.items():
+        if key not in out:
+            out[key] = value
+        elif isinstance(out[key], dict) and isinstance(value, dict):
+            out[key] = _fill_missing(out[key], value)
+    return out
 
 
 def _machine() -> dict[str, Any]:
@@ -307,7 +321,9 @@ def train(
         if not resume:
             raise ConfigError(f"{ckpt_path} exists; pass --resume to continue that run or choose another --out")
         state = load_state(ckpt_path)
-        saved_cfg = {k: v for k, v in state["train_config"].items() if k not in EXECUTION_FIELDS}
+        # settings added since the run started are at their defaults, which keep the old behaviour
+        saved_full = _fill_missing(state["train_config"], TrainConfig().to_dict())
+        saved_cfg = {k: v for k, v in saved_full.items() if k not in EXECUTION_FIELDS}
         now_cfg = {k: v for k, v in cfg_dict.items() if k not in EXECUTION_FIELDS}
         if saved_cfg != now_cfg:
             detail = ", ".join(dict_diff(saved_cfg, now_cfg))  # "field: the run's value -> this command's"
@@ -337,6 +353,8 @@ def train(
     logger.info("network: %d parameters; %d torch threads, %d data workers", count_parameters(net), threads, cfg.workers)
 
     template_cache = TemplateFeatureCache() if cfg.freeze_backbone else None
+    # an echoed base's observed crop serves `echo` consecutive steps (a chunk and the next in flight)
+    obs_cache = TemplateFeatureCache(2 * cfg.data.batch_size) if cfg.freeze_backbone and cfg.data.echo > 1 else None
     t0 = time.perf_counter()
 
     def wall() -> float:
@@ -399,7 +417,7 @@ def train(
                 t_wait = time.perf_counter()
                 batch = stream.next()
                 t_step = time.perf_counter()
-                loss = train_step(net, optimizer, batch, waldo_cfg, cfg, device, template_cache)
+                loss = train_step(net, optimizer, batch, waldo_cfg, cfg, device, template_cache, obs_cache)
                 scalars = loss.scalars()
                 done = time.perf_counter()
                 rows.append(_row(step, _lr_at(cfg, step), scalars, batch, done - t_step, t_step - t_wait))

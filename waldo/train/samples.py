@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,12 +66,14 @@ def build_training_sample(
     config: WaldoConfig,
     rng: np.random.Generator,
     views: np.ndarray | None = None,
+    prior_from: Callable[[ObservedCloud], RegistrationPrior | None] | None = None,
 ) -> TrainingSample | None:
     """Preprocess one (observation, object model, GT pose) exactly as inference does.
 
     ``views`` restricts the model cloud to some templates (view augmentation, and fewer backbone
-    passes per step). Returns None when the observation has nothing to estimate (empty mask /
-    no valid depth).
+    passes per step). ``prior_from``: the registration prior of the observed cloud from elsewhere
+    (an echoed sample's base, ``waldo.train.data``) instead of registering it here. Returns None
+    when the observation has nothing to estimate (empty mask / no valid depth).
     """
     processed = process_observation(
         observation, model.radius_mm, rng, config.backbone.image_size,
@@ -82,7 +85,7 @@ def build_training_sample(
     obs = observed_cloud(processed, config.pipeline.observed_points, rng, radii)
     mdl = model_cloud(model, config.pipeline.model_points, config.backbone.image_size, rng, views, radii)
     t_norm = (np.asarray(t_gt_mm, dtype=np.float64) - obs.centroid_mm) / obs.radius_mm
-    prior = observation_prior(obs, model, config, rng)
+    prior = observation_prior(obs, model, config, rng) if prior_from is None else prior_from(obs)
     return TrainingSample(
         obs=obs, model=mdl, R_gt=np.asarray(R_gt, dtype=np.float64), t_gt=t_norm, obj_id=model.obj_id, prior=prior
     )
@@ -149,6 +152,7 @@ def forward_train(
     device: torch.device | str = "cpu",
     template_cache: TemplateFeatureCache | None = None,
     with_dense: bool = True,
+    obs_cache: TemplateFeatureCache | None = None,
 ) -> TrainingOutputs:
     """Full forward of a batch with every block's logits; the dense stage runs from the given
     initial poses (B, 3, 3) / (B, 3) (normalised; GT plus noise in training). Dense sets are
@@ -157,13 +161,19 @@ def forward_train(
     A frozen backbone (no parameter requires grad) runs without gradients, and with a
     ``template_cache`` each template crop goes through it once per run: a template's crop is the
     same in every sample of its object, so its feature map is too. ``with_dense=False`` stops
-    after the coarse stage (``dense_logits`` empty, dense indices of width 0): a coarse-only phase."""
+    after the coarse stage (``dense_logits`` empty, dense indices of width 0): a coarse-only phase.
+    ``obs_cache``: the same for the observed crops, which repeat when samples are echoed
+    (``DataConfig.echo``); kept apart so that crops seen once do not evict the templates."""
     m = config.matcher
     B = len(samples)
     frozen = not any(p.requires_grad for p in net.backbone.parameters())
     backbone_grad = torch.no_grad if frozen else contextlib.nullcontext
-    with backbone_grad():
-        obs_maps = net.encode_images(images_to_tensor(np.stack([s.obs.crop for s in samples]), device))
+    obs_crops = np.stack([s.obs.crop for s in samples])
+    if frozen and obs_cache is not None:
+        obs_maps = _cached_template_maps(net, obs_crops, obs_cache, device)
+    else:
+        with backbone_grad():
+            obs_maps = net.encode_images(images_to_tensor(obs_crops, device))
     model_crops: list[np.ndarray] = []
     offsets: list[int] = []
     for s in samples:

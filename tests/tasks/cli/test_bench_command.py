@@ -6,8 +6,8 @@ from bench import BENCHMARKS
 from tasks.cli import main
 
 
-def test_bench_help_lists_all_seven_and_each_help_exits_0(capsys):
-    assert BENCHMARKS == ("estimator", "methods", "scenes", "scoring", "envs", "sweep", "detect")
+def test_bench_help_lists_all_eight_and_each_help_exits_0(capsys):
+    assert BENCHMARKS == ("estimator", "methods", "scenes", "scoring", "envs", "sweep", "detect", "train")
     with pytest.raises(SystemExit) as exit_info:
         main(["bench", "--help"])
     assert exit_info.value.code == 0
@@ -51,6 +51,11 @@ def test_threads_below_one_are_refused(tmp_path, capsys, threads, name, extra):
         (["sweep", "levels", "--levels", "1"], "--levels 1"),
         (["sweep", "executors", "--per-decile", "0"], "--per-decile 0"),
         (["detect", "--dataset", "d", "--per-decile", "0"], "--per-decile 0"),
+        (["train", "--recipes", "frozen-b8,nope"], "unknown ['nope']"),
+        (["train", "--threads", "0"], "every thread count must be >= 1"),
+        (["train", "--threads", "two"], "pass comma-separated thread counts"),
+        (["train", "--recipes", "frozen-b8-echo4", "--steps", "6"], "not a multiple of the echo"),
+        (["train", "--steps", "0"], "must be >= 1"),
     ],
 )
 def test_bad_counts_are_refused_before_any_work(argv, message, capsys):

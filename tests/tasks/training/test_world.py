@@ -1,5 +1,6 @@
 """The training world (tasks.training): the object splits where training and its learning diagnostics meet them."""
 
+import numpy as np
 import pytest
 
 from sim_scenes.errors import SimScenesError
@@ -28,3 +29,25 @@ def test_the_unseen_diagnostics_are_drawn_from_validation_objects_only(tmp_path)
         "seen": {"split": "train", "world_seed": VALIDATION_SEEDS["seen"]},
         "unseen": {"split": "val", "world_seed": VALIDATION_SEEDS["unseen"], "objects": val},
     }
+
+
+def test_the_sensor_options_corrupt_depth_and_masks_and_leave_the_ground_truth_exact(tmp_path):
+    objects = ("011_banana", "019_pitcher_base")
+    exact = SimTrainingWorld(0, tmp_path, n_procedural=0, width=96, height=72, objects=objects)
+    noisy = SimTrainingWorld(0, tmp_path, n_procedural=0, width=96, height=72, objects=objects,
+                             depth_noise_max=1.5, mask_noise_max=1.0)
+    changed_depth = changed_mask = 0
+    for index in range(4):
+        a, b = exact.frame(index), noisy.frame(index)
+        assert np.array_equal(a.rgb, b.rgb)  # the same scene, only the sensor differs
+        changed_depth += not np.array_equal(a.depth_m, b.depth_m)
+        for x, y in zip(a.instances, b.instances, strict=True):
+            assert np.array_equal(x.R_cam_obj, y.R_cam_obj) and x.visib_fract == y.visib_fract
+            changed_mask += not np.array_equal(x.mask_visib, y.mask_visib)
+        again = noisy.frame(index)  # a pure function of (seed, index)
+        assert np.array_equal(again.depth_m, b.depth_m)
+        assert all(np.array_equal(x.mask_visib, y.mask_visib) for x, y in zip(again.instances, b.instances, strict=True))
+    assert changed_depth >= 3 and changed_mask >= 1
+    assert noisy.describe()["sensor"] == {"depth_noise_max": 1.5, "mask_noise_max": 1.0}
+    with pytest.raises(ValueError, match="mask_noise_max"):
+        SimTrainingWorld(0, tmp_path, n_procedural=0, objects=objects, mask_noise_max=2.0)
