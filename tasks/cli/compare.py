@@ -14,6 +14,12 @@ stratified bootstrap interval ("tie" when it contains 0), and the latency ratio 
 With ``--picks``, the folders are sweeps of one plan with different ``--grasp-planner``s, and the
 output is ``picks.json`` / ``picks.md``: every planner's pick success per visibility decile beside
 the oracle, and paired differences against the first folder's planner (``tasks.sweep.picks``).
+
+With ``--losses``, the folders are sensor sweeps (several levels of depth noise, mask noise or
+mask source on the same scenes), and the output is ``losses.json`` / ``losses.md``: per method,
+what each single-factor condition costs against the base cell on the same scenes, and the
+reference's loss minus every other method's, each with its 95 % stratified bootstrap interval
+(``tasks.sweep.losses``).
 """
 
 from __future__ import annotations
@@ -39,6 +45,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="compare grasp planners instead: --runs are sweeps of the same plan, one per --grasp-planner; "
         "writes picks.json and picks.md (pick success per visibility decile beside the oracle, paired differences)",
     )
+    parser.add_argument(
+        "--losses", action="store_true",
+        help="sensor sweeps: what each condition (depth noise, mask noise, detector masks) costs each method on the "
+        "same scenes, and the reference's loss minus each other method's; writes losses.json and losses.md",
+    )
     parser.add_argument("--reference", default="waldo", help="the method every other is compared with (default waldo)")
     parser.add_argument("--out", required=True, type=Path, help="folder for methods.json and methods.md")
     parser.add_argument("--note", default="", help="a line added to the table's protocol")
@@ -55,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
     if args.picks:
         from tasks.sweep.picks import compare_picks, picks_markdown, write_picks
 
+        if args.losses:
+            raise TasksError("--picks and --losses are two different comparisons; pass one")
         picks = compare_picks(args.runs, seed=args.seed)
         json_path, md_path = write_picks(args.out, picks, command=command)
         print(picks_markdown(picks))
@@ -65,6 +78,14 @@ def run(args: argparse.Namespace) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods or len(set(methods)) != len(methods):
         raise TasksError(f"--methods {args.methods!r}: name each method once, e.g. --methods fpfh-icp,waldo")
+    if args.losses:
+        from tasks.sweep.losses import compare_losses, losses_markdown, write_losses
+
+        result = compare_losses(args.runs, methods, reference=args.reference, seed=args.seed)
+        json_path, md_path = write_losses(result, args.out, note=args.note, command=command)
+        print(losses_markdown(result, args.note))
+        print(f"written: {json_path}, {md_path}")
+        return 0
     comparison = compare_methods(args.runs, methods, reference=args.reference, seed=args.seed)
     json_path, md_path = write_comparison(args.out, comparison, note=args.note, command=command)
     print(methods_markdown(comparison, args.note))
