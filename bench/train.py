@@ -57,6 +57,7 @@ RECIPES: dict[str, Recipe] = {
     "frozen-b8": Recipe(batch=8, freeze_backbone=True),
     "frozen-b8-echo2": Recipe(batch=8, freeze_backbone=True, echo=2),
     "frozen-b8-echo4": Recipe(batch=8, freeze_backbone=True, echo=4),
+    "frozen-b8-echo8": Recipe(batch=8, freeze_backbone=True, echo=8),
 }
 
 
