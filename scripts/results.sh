@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates everything under results/ (one command): the fixed unseen-object evaluation dataset,
 # the methods + ablations table, the method benchmark, the methods table (results/methods/), the
-# standard occlusion sweep, the sensor and detector tracks and the clutter-removal protocol. Each step resumes if
+# standard occlusion sweep, the sensor, detector and paired sensor tracks and the clutter-removal protocol. Each step resumes if
 # interrupted. Pass --quick to skip the (long) sweeps and the clutter removal.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -38,6 +38,13 @@ if [ "${1:-}" != "--quick" ]; then
   $wb sweep --config configs/detector_sweep.yaml --out runs/detector
   mkdir -p results/detector
   cp runs/detector/{summary.json,results.md,sweep_config.json,recall_per_decile.png,ar_vs_uar.png,uar_by_masks.png,heatmap_masks.png} results/detector/
+  # the paired sensor track: what depth noise, mask noise and detector masks cost waldo and fpfh-icp
+  # on the same 300 scenes (two seeds), the reference's loss against the baseline's
+  for seed in 2026 2027; do
+    $wb sweep --config configs/sensor_paired_sweep.yaml --seed $seed --out runs/sensor_paired_s$seed
+  done
+  $wb compare --losses --runs runs/sensor_paired_s2026 runs/sensor_paired_s2027 --methods waldo,fpfh-icp \
+    --reference waldo --out results/sensor_paired
   # clutter removal (VGN/GIGA protocol): packed and pile, the oracle and the model-free planner on
   # the floating gripper, the oracle on the UR5e; 100 episodes of 5 objects each
   for layout in packed pile; do

@@ -151,7 +151,7 @@ def losses_markdown(result: Mapping[str, Any], note: str = "", command: str = ""
     ref = result["reference"]
     lines = ["# What each sensor condition costs, paired on the same scenes", ""]
     lines += [f"- Sweeps: {', '.join(f'`{f}`' for f in result['folders'])}; {result['scenes']} scenes; "
-              f"base cell {result['base_cell']}.",
+              "base cell " + ", ".join(f"{k} {v}" for k, v in result["base_cell"].items()) + ".",
               "- A loss is the condition's UAR minus the base cell's on the scenes where the method has both "
               "(95 % bootstrap interval stratified by achieved decile); crossed cells are left out.",
               f"- Difference of losses: `{ref}`'s loss minus the row's on the same scenes (>= 0: `{ref}` loses "
@@ -160,13 +160,16 @@ def losses_markdown(result: Mapping[str, Any], note: str = "", command: str = ""
         lines.append(f"- {note}")
     if command:
         lines.append(f"- Made by `{command}`.")
-    lines += ["", "## UAR per cell and loss against the base cell", "",
-              "| method | base | " + " | ".join(f"{c} (loss [95 % CI])" for c in conds) + " |",
-              "|---|---|" + "---|" * len(conds)]
+    lines += ["", "## UAR per cell (the same scenes in every cell)", "",
+              "| method | base | " + " | ".join(conds) + " |", "|---|---|" + "---|" * len(conds)]
     for m, row in result["per_method"].items():
-        cells = [f"{row[c]['uar']:.3f} ({_fmt(row[c]['loss'])})" if row[c]["uar"] is not None else "-" for c in conds]
+        cells = ["-" if row[c]["uar"] is None else f"{row[c]['uar']:.3f}" for c in conds]
         base = row["base"]["uar"]
         lines.append(f"| `{m}` | {'-' if base is None else f'{base:.3f}'} | " + " | ".join(cells) + " |")
+    lines += ["", "## Loss: the condition minus the base cell, same scenes [95 % CI]", "",
+              "| method | " + " | ".join(conds) + " |", "|---|" + "---|" * len(conds)]
+    for m, row in result["per_method"].items():
+        lines.append(f"| `{m}` | " + " | ".join(_fmt(row[c]["loss"]) for c in conds) + " |")
     lines += ["", f"## Difference of losses: `{ref}`'s loss minus the row's", "",
               "| row | " + " | ".join(conds) + " |", "|---|" + "---|" * len(conds)]
     for m, row in result["difference_of_losses"].items():
