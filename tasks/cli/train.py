@@ -95,6 +95,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "severity drawn in [0, MAX] (default 0; at most 1), under the augmentations",
     )
     parser.add_argument(
+        "--detector-masks", type=float, default=0.0, metavar="P",
+        help="the share of training scenes whose masks are rgbd-templates detections (the sweeps' detector masks) "
+        "instead of the ground truth (default 0); those skip --mask-noise",
+    )
+    parser.add_argument(
         "--withhold-prior", type=float, default=0.0, metavar="P",
         help="share of samples trained without their registration prior, as the estimator's prior-free coarse pass sees them (default 0)",
     )
@@ -205,13 +210,15 @@ def _run(args: argparse.Namespace) -> int:
     cache = args.cache_dir or default_cache_dir()
     objects = tuple(n.strip() for n in args.objects.split(",") if n.strip()) if args.objects else None
     world_args = (args.seed, str(cache), args.procedural, args.width, args.height, objects)
-    noise = cfg.data.sensor_depth_noise_max, cfg.data.sensor_mask_noise_max
-    world = make_sim_world(*world_args, depth_noise_max=noise[0], mask_noise_max=noise[1])
+    d = cfg.data
+    sensor: dict[str, Any] = {"depth_noise_max": d.sensor_depth_noise_max, "mask_noise_max": d.sensor_mask_noise_max,
+              "detector_share": d.sensor_detector_share}
+    world = make_sim_world(*world_args, **sensor)
     world.prepare_all(progress=not args.no_progress)
     recipe = world.describe()
     del world  # the data workers build their own; templates are now cached on disk
     result = train(
-        functools.partial(make_sim_world, *world_args, depth_noise_max=noise[0], mask_noise_max=noise[1]),
+        functools.partial(make_sim_world, *world_args, **sensor),
         args.out,
         cfg,
         waldo_cfg,
@@ -240,7 +247,8 @@ def _data_config(args: argparse.Namespace) -> Any:
 
     return DataConfig(batch_size=args.batch, n_template_pairs=args.template_pairs, frames_reuse=args.frames_reuse,
                       p_withhold_prior=args.withhold_prior, echo=args.echo,
-                      sensor_depth_noise_max=args.depth_noise, sensor_mask_noise_max=args.mask_noise)
+                      sensor_depth_noise_max=args.depth_noise, sensor_mask_noise_max=args.mask_noise,
+                      sensor_detector_share=args.detector_masks)
 
 
 def _ship(weights: Path, preset_name: str, target: Path | None = None) -> Path:

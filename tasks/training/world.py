@@ -57,7 +57,11 @@ class SimTrainingWorld:
     ``[0, depth_noise_max]``, and each instance's visible mask through ``waldo.mask_noise.corrupt_mask``
     at a severity drawn uniformly in ``[0, mask_noise_max]`` per instance, as the sensor cells of a
     sweep deliver them (``tasks.evaluation.sensor``), from generators of (seed, i) of their own; the
-    ground truth (poses, ``visib_fract``) stays exact. At 0 (the default) frames are unchanged.
+    ground truth (poses, ``visib_fract``) stays exact. With ``detector_share`` > 0, that share of
+    the frames (drawn per frame) takes every instance's mask from ``rgbd-templates`` instead, on the
+    sensed image with the frame's objects as candidates: the best detection of the instance's object,
+    as the sweeps' detector masks are chosen (``waldo.detection.match_target``); an instance whose
+    object is not detected keeps its mask. At 0 (the defaults) frames are unchanged.
     """
 
     def __init__(
@@ -72,6 +76,7 @@ class SimTrainingWorld:
         split: str = "train",
         depth_noise_max: float = 0.0,
         mask_noise_max: float = 0.0,
+        detector_share: float = 0.0,
     ) -> None:
         from sim_scenes.mesh_render import MeshRenderer
         from sim_scenes.objects import SPLITS, ObjectLibrary
@@ -84,8 +89,11 @@ class SimTrainingWorld:
             raise ValueError(f"depth_noise_max={depth_noise_max!r}: pass a depth-noise level >= 0 (1 = the default sensor)")
         if not (np.isfinite(mask_noise_max) and 0 <= mask_noise_max <= 1):
             raise ValueError(f"mask_noise_max={mask_noise_max!r}: pass a mask-noise severity in [0, 1]")
+        if not (np.isfinite(detector_share) and 0 <= detector_share <= 1):
+            raise ValueError(f"detector_share={detector_share!r}: pass the share of frames with detector masks, in [0, 1]")
         self.depth_noise_max = float(depth_noise_max)
         self.mask_noise_max = float(mask_noise_max)
+        self.detector_share = float(detector_share)
         # with the validation objects, so asking to train on one is refused by name; its train split
         # (and so the training world) is the default library's
         default = ObjectLibrary.default(validation=True)
@@ -146,7 +154,7 @@ class SimTrainingWorld:
 
     def _through_sensor(self, frame: Any, index: int) -> Any:
         """``frame`` as the benchmark's sensor delivers it (see the class docstring)."""
-        if self.depth_noise_max == 0 and self.mask_noise_max == 0:
+        if self.depth_noise_max == 0 and self.mask_noise_max == 0 and self.detector_share == 0:
             return frame
         from sim_scenes.depth_noise import DepthNoiseModel, apply_depth_noise
         from waldo.mask_noise import corrupt_mask
@@ -157,12 +165,28 @@ class SimTrainingWorld:
             level = float(rng.uniform(0.0, self.depth_noise_max))
             depth = apply_depth_noise(depth, DepthNoiseModel().at_level(level), rng)
         instances = frame.instances
-        if self.mask_noise_max > 0:
+        if self.detector_share > 0 and rng.random() < self.detector_share:
+            instances = self._detected_masks(frame.rgb, depth, frame.K, instances)
+        elif self.mask_noise_max > 0:
             instances = tuple(
                 dataclasses.replace(inst, mask_visib=corrupt_mask(inst.mask_visib, rng, float(rng.uniform(0.0, self.mask_noise_max))))
                 for inst in frame.instances
             )
         return dataclasses.replace(frame, depth_m=depth, instances=instances)
+
+    def _detected_masks(self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, instances: tuple[Any, ...]) -> tuple[Any, ...]:
+        """Each instance with its object's best ``rgbd-templates`` detection as its visible mask."""
+        from waldo.detection import detect_image, match_target
+
+        ids = [int(inst.obj_id) for inst in instances]
+        counts = {i: ids.count(i) for i in set(ids)}
+        models = {i: self.object_model(i) for i in sorted(counts)}
+        detections = detect_image(np.asarray(rgb), np.asarray(depth_m), np.asarray(K), models, counts)
+        out = []
+        for inst in instances:
+            match = match_target(detections, int(inst.obj_id))
+            out.append(inst if match.detection is None else dataclasses.replace(inst, mask_visib=np.asarray(match.detection.mask, dtype=bool)))
+        return tuple(out)
 
     def object_model(self, obj_id: int) -> Any:
         from waldo.templates import prepare_object_model
@@ -210,7 +234,8 @@ class SimTrainingWorld:
             "procedural_shapes": len(self._procedural_symmetries),
             "occlusion_bands": [list(b) for b in DECILE_BANDS],
             "image_size": [self._base.width, self._base.height],
-            "sensor": {"depth_noise_max": self.depth_noise_max, "mask_noise_max": self.mask_noise_max},
+            "sensor": {"depth_noise_max": self.depth_noise_max, "mask_noise_max": self.mask_noise_max,
+                       "detector_share": self.detector_share},
             "validation_sets": {
                 name: {"split": split, "world_seed": VALIDATION_SEEDS[name]}
                 | ({} if split == "train" else {"objects": library.names(split=split)})
@@ -221,12 +246,12 @@ class SimTrainingWorld:
 
 def make_sim_world(
     seed: int, cache_dir: str, n_procedural: int, width: int, height: int, objects: tuple[str, ...] | None = None,
-    split: str = "train", depth_noise_max: float = 0.0, mask_noise_max: float = 0.0,
+    split: str = "train", depth_noise_max: float = 0.0, mask_noise_max: float = 0.0, detector_share: float = 0.0,
 ) -> SimTrainingWorld:
     """Module-level factory so worker processes can build their own world (renderers do not pickle)."""
     return SimTrainingWorld(
         seed, cache_dir, n_procedural, width, height, objects, split=split,
-        depth_noise_max=depth_noise_max, mask_noise_max=mask_noise_max,
+        depth_noise_max=depth_noise_max, mask_noise_max=mask_noise_max, detector_share=detector_share,
     )
 
 

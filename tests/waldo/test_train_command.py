@@ -16,7 +16,7 @@ def test_train_command_runs_on_simulated_scenes(tmp_path, capsys):
         "train", "--preset", "sam6d", "--config", str(config), "--out", str(out), "--steps", "2", "--batch", "1",
         "--workers", "0", "--objects", "bbq_sauce", "--procedural", "1", "--width", "160", "--height", "120",
         "--template-pairs", "1", "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--validation-size", "0",
-        "--depth-noise", "1.5", "--mask-noise", "0.5", "--echo", "2",
+        "--depth-noise", "1.5", "--mask-noise", "0.5", "--detector-masks", "0.5", "--echo", "2",
     ]
     assert main(argv) == 0
     for name in ("checkpoint.pt", "curves.csv", "curves.png", "run.json", "final.pt"):
@@ -28,9 +28,10 @@ def test_train_command_runs_on_simulated_scenes(tmp_path, capsys):
     assert recipe["objects_train"] == ["bbq_sauce"] and recipe["procedural_shapes"] == 1
     assert len(recipe["occlusion_bands"]) == 10
     # the benchmark's sensor and the echo factor are training settings: recorded, checked on resume
-    assert recipe["sensor"] == {"depth_noise_max": 1.5, "mask_noise_max": 0.5}
+    assert recipe["sensor"] == {"depth_noise_max": 1.5, "mask_noise_max": 0.5, "detector_share": 0.5}
     data = record["train_config"]["data"]
     assert data["sensor_depth_noise_max"] == 1.5 and data["sensor_mask_noise_max"] == 0.5 and data["echo"] == 2
+    assert data["sensor_detector_share"] == 0.5
     # the sam6d preset trains without the occlusion-focused augmentations
     aug = record["train_config"]["augment"]
     assert aug["p_mask_split"] == 0 and aug["p_depth_ellipse_dropout"] == 0 and aug["p_view_single"] == 0
@@ -47,6 +48,7 @@ def test_train_command_refuses_test_split_objects(tmp_path, capsys):
     ("--depth-noise", "-1", "sensor_depth_noise_max=-1.0; pass a level >= 0"),
     ("--mask-noise", "2", "sensor_mask_noise_max=2.0; pass a severity in [0, 1]"),
     ("--echo", "0", "--echo 0: pass 1"),
+    ("--detector-masks", "1.5", "sensor_detector_share=1.5; pass a share in [0, 1]"),
 ])
 def test_train_command_refuses_bad_sensor_and_echo_settings(tmp_path, capsys, flag, value, message):
     assert main(["train", "--preset", "waldo", "--out", str(tmp_path / "x"), flag, value]) == 2

@@ -107,8 +107,12 @@ class DataConfig:
     # simulator); kept here so that the run records them and a resume with other values is refused
     sensor_depth_noise_max: float = 0.0
     sensor_mask_noise_max: float = 0.0
+    # the share of frames whose masks are rgbd-templates detections instead (those skip the mask noise)
+    sensor_detector_share: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.sensor_detector_share) and 0 <= self.sensor_detector_share <= 1):
+            raise ConfigError(f"DataConfig.sensor_detector_share={self.sensor_detector_share}; pass a share in [0, 1]")
         if not (math.isfinite(self.sensor_depth_noise_max) and self.sensor_depth_noise_max >= 0):
             raise ConfigError(f"DataConfig.sensor_depth_noise_max={self.sensor_depth_noise_max}; pass a level >= 0 (1 = the default sensor)")
         if not (math.isfinite(self.sensor_mask_noise_max) and 0 <= self.sensor_mask_noise_max <= 1):

@@ -48,6 +48,28 @@ def test_the_sensor_options_corrupt_depth_and_masks_and_leave_the_ground_truth_e
         assert np.array_equal(again.depth_m, b.depth_m)
         assert all(np.array_equal(x.mask_visib, y.mask_visib) for x, y in zip(again.instances, b.instances, strict=True))
     assert changed_depth >= 3 and changed_mask >= 1
-    assert noisy.describe()["sensor"] == {"depth_noise_max": 1.5, "mask_noise_max": 1.0}
+    assert noisy.describe()["sensor"] == {"depth_noise_max": 1.5, "mask_noise_max": 1.0, "detector_share": 0.0}
     with pytest.raises(ValueError, match="mask_noise_max"):
         SimTrainingWorld(0, tmp_path, n_procedural=0, objects=objects, mask_noise_max=2.0)
+
+
+@pytest.mark.slow  # the detector's object signatures: ~10-40 s with the machine's load
+def test_a_share_of_frames_takes_its_masks_from_the_detector(tmp_path):
+    from waldo.detection import detect_image, match_target
+
+    objects = ("011_banana", "019_pitcher_base")
+    exact = SimTrainingWorld(0, tmp_path, n_procedural=0, width=160, height=120, objects=objects)
+    detected = SimTrainingWorld(0, tmp_path, n_procedural=0, width=160, height=120, objects=objects, detector_share=1.0)
+    frame, sensed = exact.frame(1), detected.frame(1)
+    assert np.array_equal(frame.depth_m, sensed.depth_m)  # no depth noise asked for
+    ids = [int(i.obj_id) for i in frame.instances]
+    models = {i: exact.object_model(i) for i in sorted(set(ids))}
+    detections = detect_image(frame.rgb, frame.depth_m, frame.K, models, {i: ids.count(i) for i in set(ids)})
+    for gt, inst in zip(frame.instances, sensed.instances, strict=True):
+        match = match_target(detections, int(gt.obj_id))
+        expected = gt.mask_visib if match.detection is None else match.detection.mask
+        assert np.array_equal(inst.mask_visib, expected)  # the sweeps' choice: the object's best detection
+        assert inst.visib_fract == gt.visib_fract and np.array_equal(inst.R_cam_obj, gt.R_cam_obj)
+    assert any(not np.array_equal(a.mask_visib, b.mask_visib) for a, b in zip(frame.instances, sensed.instances, strict=True))
+    with pytest.raises(ValueError, match="detector_share"):
+        SimTrainingWorld(0, tmp_path, n_procedural=0, objects=objects, detector_share=1.5)
