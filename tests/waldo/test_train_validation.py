@@ -44,6 +44,10 @@ def test_validation_set_is_fixed_and_evaluate_reports_every_block(world):
     b = build_validation_set(world, "seen", 5, 42, cfg, data)
     assert len(a) == 5
     np.testing.assert_array_equal(a.samples[3].obs.points, b.samples[3].obs.points)
+    # the sets do not depend on how a run echoes its training samples
+    echoed = build_validation_set(world, "seen", 5, 42, cfg, dataclasses.replace(data, echo=4))
+    for x, y in zip(a.samples, echoed.samples, strict=True):
+        np.testing.assert_array_equal(x.obs.points, y.obs.points)
     net = build_network(cfg, seed=0)
     m1 = evaluate(net, a, cfg, TrainConfig().loss)
     m2 = evaluate(net, a, cfg, TrainConfig().loss)

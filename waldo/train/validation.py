@@ -135,8 +135,9 @@ def build_validation_set(
 
     if size < 1:
         raise ConfigError(f"validation set {name!r}: size must be >= 1, got {size}")
-    # every sample keeps its prior: the figures stay comparable across runs that withhold it in training
-    cfg = dataclasses.replace(data_cfg, batch_size=chunk, frames_reuse=1, p_withhold_prior=0.0)
+    # every sample keeps its prior and is drawn afresh: the figures stay comparable across runs that
+    # withhold it or echo samples in training
+    cfg = dataclasses.replace(data_cfg, batch_size=chunk, frames_reuse=1, p_withhold_prior=0.0, echo=1)
     aug = AugmentConfig.preset("none")
     samples, init_R, init_t, syms = [], [], [], []
     with tqdm(total=size, desc=f"validation set {name}", unit="sample", disable=not progress) as bar:
