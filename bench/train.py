@@ -85,8 +85,6 @@ def run_throughput(
     recipes: list[str], threads: list[int], steps: int, warmup: int, weights: Path, cache_dir: Path, procedural: int = 40,
 ) -> list[dict[str, Any]]:
     """Samples per second of every (recipe, threads), each a short real run forked from ``weights``."""
-    import torch
-
     from waldo.checkpoint import load_checkpoint
     from waldo.train.curves import read_curves
     from waldo.train.loop import train
@@ -110,7 +108,6 @@ def run_throughput(
                 "median_step_s": float(statistics.median(wall)), "data_wait_share": float(curves["data_wait_s"][timed].sum() / wall.sum()),
             })
             print(f"{name} threads {n_threads}: {rows[-1]['samples_per_s']:.3f} samples/s", flush=True)
-    torch.set_num_threads(max(threads))
     base = rows[0]["samples_per_s"]
     for row in rows:
         row["ratio_to_first"] = row["samples_per_s"] / base
