@@ -50,6 +50,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="sensor sweeps: what each condition (depth noise, mask noise, detector masks) costs each method on the "
         "same scenes, and the reference's loss minus each other method's; writes losses.json and losses.md",
     )
+    parser.add_argument(
+        "--best-of", default="", metavar="A,B",
+        help="with --losses: add the per-scene best of these methods (by the ground truth) as a row, e.g. "
+        "waldo-nonet,waldo-noprior (waldo's two halves: what its ranking gives away)",
+    )
     parser.add_argument("--reference", default="waldo", help="the method every other is compared with (default waldo)")
     parser.add_argument("--out", required=True, type=Path, help="folder for methods.json and methods.md")
     parser.add_argument("--note", default="", help="a line added to the table's protocol")
@@ -81,11 +86,14 @@ def run(args: argparse.Namespace) -> int:
     if args.losses:
         from tasks.sweep.losses import compare_losses, losses_markdown, write_losses
 
-        result = compare_losses(args.runs, methods, reference=args.reference, seed=args.seed)
+        best_of = [m.strip() for m in args.best_of.split(",") if m.strip()]
+        result = compare_losses(args.runs, methods, reference=args.reference, seed=args.seed, best_of=best_of)
         json_path, md_path = write_losses(result, args.out, note=args.note, command=command)
         print(losses_markdown(result, args.note))
         print(f"written: {json_path}, {md_path}")
         return 0
+    if args.best_of:
+        raise TasksError("--best-of belongs to --losses; pass --losses too")
     comparison = compare_methods(args.runs, methods, reference=args.reference, seed=args.seed)
     json_path, md_path = write_comparison(args.out, comparison, note=args.note, command=command)
     print(methods_markdown(comparison, args.note))

@@ -9,7 +9,13 @@ interval (``tasks.sweep.summary.paired_difference``: instances resampled within 
 decile). For the reference method against every other one, the *difference of losses* on the
 scenes where both have both cells: the reference's loss minus the row's, per scene
 ``(ref_cond - ref_base) - (row_cond - row_base)``; >= 0 means the reference loses no more than the
-row. An interval containing 0 is a tie.
+row. An interval containing 0 is a tie. And the reference against every other row within each cell
+(the base and each condition): the paired difference of the two on the same scenes.
+
+``best_of``: methods whose per-scene best (by the ground truth, in each cell) is added as a row,
+``"best of A / B"``: what a perfect choice between them would score, e.g. waldo's two halves
+(``waldo-nonet``, the prior alone, and ``waldo-noprior``, the network alone), so that the
+reference minus it is what the reference's own ranking gives away.
 
 Scenes are matched by folder and instance id, at the base level of the non-sensor factors
 (distractors). A miss counts as correctness 0, as in UAR; a scene that could not be generated and
@@ -79,16 +85,28 @@ def _uar(values: Sequence[float], strata: Sequence[int]) -> float | None:
 
 
 def compare_losses(
-    folders: Sequence[str | os.PathLike[str]], methods: Sequence[str], reference: str = "waldo", seed: int = 0
+    folders: Sequence[str | os.PathLike[str]], methods: Sequence[str], reference: str = "waldo", seed: int = 0,
+    best_of: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """The losses (see the module docstring) of ``methods`` over the sensor sweeps in ``folders``."""
+    """The losses (see the module docstring) of ``methods`` over the sensor sweeps in ``folders``,
+    with the per-scene best of ``best_of`` as one more row when given."""
     if reference not in methods:
         raise TasksError(f"--reference {reference!r} is not among --methods {','.join(methods)}; add it")
+    if len(best_of) == 1:
+        raise TasksError(f"--best-of {best_of[0]}: name at least two methods to take the per-scene best of")
     scores, deciles, base, levels = _read(folders)
     found = sorted({m for (_, _, _, m) in scores})
-    missing = [m for m in methods if m not in found]
+    missing = [m for m in [*methods, *best_of] if m not in found]
     if missing:
         raise TasksError(f"methods {missing} have no records in {', '.join(map(str, folders))}; they hold {found}")
+    methods = list(methods)
+    if best_of:
+        name = "best of " + " / ".join(best_of)
+        keys = {(f, i, c) for (f, i, c, m) in scores if m == best_of[0]}
+        for f, i, c in keys:
+            if all((f, i, c, m) in scores for m in best_of):
+                scores[(f, i, c, name)] = max(scores[(f, i, c, m)] for m in best_of)
+        methods.append(name)
     base_cell = tuple(base.get(k) for k in SENSOR_FACTORS)
     conditions = []
     for i, k in enumerate(SENSOR_FACTORS):
@@ -130,8 +148,17 @@ def compare_losses(
             ref_loss = [a - b for a, b in zip(values(reference, cell, keep), values(reference, base_cell, keep), strict=True)]
             row_loss = [a - b for a, b in zip(values(m, cell, keep), values(m, base_cell, keep), strict=True)]
             diffs[m][name] = paired_difference(ref_loss, row_loss, [deciles[s] for s in keep], seed=seed)
+    gaps: dict[str, Any] = {}
+    for m in methods:
+        if m == reference:
+            continue
+        gaps[m] = {}
+        for name, cell in [("base", base_cell), *conditions]:
+            keep = [s for s in scenes if (*s, cell, reference) in scores and (*s, cell, m) in scores]
+            gaps[m][name] = paired_difference(values(reference, cell, keep), values(m, cell, keep), [deciles[s] for s in keep], seed=seed)
     return {
         "folders": [str(f) for f in folders], "methods": list(methods), "reference": reference,
+        "best_of": list(best_of), "difference_per_cell": gaps,
         "base_cell": dict(zip(SENSOR_FACTORS, base_cell, strict=True)), "conditions": [n for n, _ in conditions],
         "scenes": len(scenes), "per_method": out_methods, "difference_of_losses": diffs, "bootstrap_seed": seed,
     }
@@ -174,6 +201,10 @@ def losses_markdown(result: Mapping[str, Any], note: str = "", command: str = ""
               "| row | " + " | ".join(conds) + " |", "|---|" + "---|" * len(conds)]
     for m, row in result["difference_of_losses"].items():
         lines.append(f"| `{ref}` - `{m}` | " + " | ".join(_fmt(row[c]) for c in conds) + " |")
+    lines += ["", f"## `{ref}` minus the row within each cell, same scenes", "",
+              "| row | base | " + " | ".join(conds) + " |", "|---|---|" + "---|" * len(conds)]
+    for m, row in result["difference_per_cell"].items():
+        lines.append(f"| `{ref}` - `{m}` | " + " | ".join(_fmt(row[c]) for c in ["base", *conds]) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -58,3 +58,22 @@ def test_the_command_writes_both_tables_and_refuses_a_sweep_without_conditions(s
         compare_losses([plain], ["fpfh-icp"], reference="fpfh-icp")
     with pytest.raises(TasksError, match="no records"):
         compare_losses([sensor_sweep], ["fpfh-icp", "sam6d"], reference="fpfh-icp")
+
+
+def test_the_best_of_two_methods_is_a_row_and_each_cell_has_the_reference_gap(sensor_sweep):
+    result = compare_losses([sensor_sweep], ["fpfh-icp"], reference="fpfh-icp", best_of=list(METHODS))
+    best = "best of " + " / ".join(METHODS)
+    assert result["methods"] == ["fpfh-icp", best] and result["best_of"] == list(METHODS)
+    plain = compare_losses([sensor_sweep], list(METHODS), reference="fpfh-icp")
+    for cell in ["base", *result["conditions"]]:
+        row = result["per_method"][best][cell]
+        uar = row["uar"]
+        for m in METHODS:  # the per-scene best scores at least each of the two
+            other = plain["per_method"][m][cell]["uar"]
+            assert uar >= other - 1e-9
+        gap = result["difference_per_cell"][best][cell]
+        assert gap["diff"] <= 1e-9  # the reference is one of the two: it never beats their best
+    assert plain["difference_per_cell"][USER_ESTIMATOR]["base"]["diff"] == pytest.approx(
+        plain["per_method"]["fpfh-icp"]["base"]["uar"] - plain["per_method"][USER_ESTIMATOR]["base"]["uar"], abs=1e-9)
+    with pytest.raises(TasksError, match="at least two"):
+        compare_losses([sensor_sweep], ["fpfh-icp"], reference="fpfh-icp", best_of=["fpfh-icp"])
