@@ -44,7 +44,9 @@ if [ "${1:-}" != "--quick" ]; then
     $wb sweep --config configs/sensor_paired_sweep.yaml --seed $seed --out runs/sensor_paired_s$seed
   done
   $wb compare --losses --runs runs/sensor_paired_s2026 runs/sensor_paired_s2027 --methods waldo,fpfh-icp \
-    --reference waldo --out results/sensor_paired
+    --reference waldo --out results/sensor_paired \
+    --note "Test split (the 12 unseen objects), configs/sensor_paired_sweep.yaml for seeds 2026 and 2027: 15 occlusion targets per decile each, 3 distractors, the shipped weights; detector masks are the best rgbd-templates detection of the target's object, a miss (correctness 0) when there is none."
+  cp runs/sensor_paired_s2026/sweep_config.json results/sensor_paired/sweep_config.json
   # clutter removal (VGN/GIGA protocol): packed and pile, the oracle and the model-free planner on
   # the floating gripper, the oracle on the UR5e; 100 episodes of 5 objects each
   for layout in packed pile; do
