@@ -144,7 +144,8 @@ def compare_losses(
             continue
         diffs[m] = {}
         for name, cell in conditions:
-            keep = [s for s in both(reference, cell) if s in set(both(m, cell))]
+            row_scenes = set(both(m, cell))
+            keep = [s for s in both(reference, cell) if s in row_scenes]
             ref_loss = [a - b for a, b in zip(values(reference, cell, keep), values(reference, base_cell, keep), strict=True)]
             row_loss = [a - b for a, b in zip(values(m, cell, keep), values(m, base_cell, keep), strict=True)]
             diffs[m][name] = paired_difference(ref_loss, row_loss, [deciles[s] for s in keep], seed=seed)

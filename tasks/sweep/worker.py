@@ -242,13 +242,12 @@ class InstanceRunner:
         """The target's mask from ``rgbd-templates`` on the sensed image: the best detection of its
         object among the scene's objects (the candidates a BOP targets list names), chosen without
         the ground truth; returns mask (None: not detected), score, IoU with the GT visible mask, time."""
-        from waldo.detection import detect_image, match_target
+        from waldo.detection import detect_scene_objects, match_target
 
         t0 = time.perf_counter()
-        ids = [int(inst.obj_id) for inst in frame.instances]
-        counts = {i: ids.count(i) for i in set(ids)}
-        models = {i: self.object_model(i) for i in sorted(counts)}
-        detections = detect_image(sensed["rgb"], sensed["depth"], sensed["K"], models, counts)
+        detections = detect_scene_objects(
+            sensed["rgb"], sensed["depth"], sensed["K"], (inst.obj_id for inst in frame.instances), self.object_model
+        )
         match = match_target(detections, obj_id, np.asarray(frame.target.mask_visib, dtype=bool))
         det = match.detection
         return {"mask": None if det is None else np.asarray(det.mask, dtype=bool),

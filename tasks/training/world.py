@@ -176,12 +176,11 @@ class SimTrainingWorld:
 
     def _detected_masks(self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, instances: tuple[Any, ...]) -> tuple[Any, ...]:
         """Each instance with its object's best ``rgbd-templates`` detection as its visible mask."""
-        from waldo.detection import detect_image, match_target
+        from waldo.detection import detect_scene_objects, match_target
 
-        ids = [int(inst.obj_id) for inst in instances]
-        counts = {i: ids.count(i) for i in set(ids)}
-        models = {i: self.object_model(i) for i in sorted(counts)}
-        detections = detect_image(np.asarray(rgb), np.asarray(depth_m), np.asarray(K), models, counts)
+        detections = detect_scene_objects(
+            np.asarray(rgb), np.asarray(depth_m), np.asarray(K), (inst.obj_id for inst in instances), self.object_model
+        )
         out = []
         for inst in instances:
             match = match_target(detections, int(inst.obj_id))

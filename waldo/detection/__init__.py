@@ -1,7 +1,8 @@
 """Instance detection without ground truth: ``rgbd-templates`` (class-agnostic RGB-D proposals
 identified against each object's rendered templates; no training, no download).
 
-Per image: ``detect_image(rgb, depth_m, K, object_models) -> list[Detection]``; per target:
+Per image: ``detect_image(rgb, depth_m, K, object_models) -> list[Detection]`` (or
+``detect_scene_objects`` with the scene's own objects as the candidates); per target:
 ``match_target(detections, obj_id, gt_mask) -> TargetMatch`` (best detection of the object and
 its IoU with the ground-truth visible mask).
 """
@@ -15,6 +16,7 @@ from waldo.detection.detector import (
     RgbdTemplateDetector,
     TargetMatch,
     detect_image,
+    detect_scene_objects,
     mask_iou,
     match_target,
 )
@@ -32,6 +34,7 @@ __all__ = [
     "RgbdTemplateDetector",
     "TargetMatch",
     "detect_image",
+    "detect_scene_objects",
     "mask_iou",
     "match_target",
 ]

@@ -18,7 +18,7 @@ signatures are cached per ``RgbdTemplateDetector`` (keyed by the model's mesh ha
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +44,7 @@ __all__ = [
     "TargetMatch",
     "RgbdTemplateDetector",
     "detect_image",
+    "detect_scene_objects",
     "mask_iou",
     "match_target",
     "DETECTOR_METHODS",
@@ -254,3 +255,20 @@ def detect_image(
     detector = _DEFAULT.setdefault(settings, RgbdTemplateDetector(settings))
     result = detector.detect(rgb, depth_m, K, object_models, inst_counts)
     return sorted(result.detections, key=lambda d: -d.score)
+
+
+def detect_scene_objects(
+    rgb: np.ndarray,
+    depth_m: np.ndarray,
+    K: np.ndarray,
+    obj_ids: Iterable[int],
+    object_model: Callable[[int], ObjectModel],
+    settings: DetectorSettings | None = None,
+) -> list[Detection]:
+    """``detect_image`` with the scene's own objects as the candidates, as a BOP targets list names
+    them: each distinct id of ``obj_ids`` (one per instance in the scene) once, expected as many
+    times as it occurs; ``object_model(obj_id)`` gives its ``ObjectModel``."""
+    ids = [int(i) for i in obj_ids]
+    counts = {i: ids.count(i) for i in set(ids)}
+    models = {i: object_model(i) for i in sorted(counts)}
+    return detect_image(rgb, depth_m, K, models, counts, settings)

@@ -43,7 +43,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Generic, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -75,6 +75,8 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
+
+V = TypeVar("V")
 
 #: Frame index offset for a replacement frame when a frame has no usable instance.
 FALLBACK_STRIDE = 1 << 40
@@ -187,6 +189,30 @@ def _candidates(frame: Any, rng: np.random.Generator, p_target: float, min_px: i
     return order
 
 
+def _instance_observation(frame: Any, inst: Any) -> Observation:
+    """One frame instance as the estimator sees it: the frame's image with the instance's visible mask."""
+    return Observation(
+        rgb=np.asarray(frame.rgb), depth_m=np.asarray(frame.depth_m, dtype=np.float32), K=np.asarray(frame.K),
+        mask=np.asarray(inst.mask_visib, dtype=bool), obj_id=int(inst.obj_id),
+    )
+
+
+def _finish_sample(
+    world: TrainingWorld, sample: TrainingSample, obj_id: int, model: ObjectModel, rng: np.random.Generator,
+    data_cfg: DataConfig,
+) -> tuple[TrainingSample, np.ndarray, np.ndarray, np.ndarray]:
+    """A built sample's last draws: the prior's withholding and the dense stage's start, with the
+    object's symmetries: (sample, R0, t0, symmetry transforms)."""
+    if data_cfg.p_withhold_prior > 0 and sample.prior is not None and rng.random() < data_cfg.p_withhold_prior:
+        sample = dataclasses.replace(sample, prior=NO_PRIOR)
+    discrete, continuous = world.symmetries(obj_id)
+    sym = symmetry_transforms(discrete, continuous, model.radius_mm)
+    R0, t0 = noisy_pose(
+        sample.R_gt, sample.t_gt, rng, data_cfg.init_rot_sigma_deg, data_cfg.init_rot_max_deg, data_cfg.init_t_sigma
+    )
+    return sample, R0, t0, sym
+
+
 def _one_sample(
     world: TrainingWorld,
     frame_index: int,
@@ -198,10 +224,7 @@ def _one_sample(
     frame = world.frame(frame_index)
     for inst_index in _candidates(frame, rng, data_cfg.p_target, data_cfg.min_visible_px):
         inst = frame.instances[inst_index]
-        obs = Observation(
-            rgb=np.asarray(frame.rgb), depth_m=np.asarray(frame.depth_m, dtype=np.float32), K=np.asarray(frame.K),
-            mask=np.asarray(inst.mask_visib, dtype=bool), obj_id=int(inst.obj_id),
-        )
+        obs = _instance_observation(frame, inst)
         model = world.object_model(int(inst.obj_id))
         pairs = opposing_view_pairs(template_view_dirs(model))
         aug = augment_observation(obs, inst.R_cam_obj, inst.t_cam_obj_mm, aug_cfg, rng)
@@ -213,14 +236,7 @@ def _one_sample(
             applied = ()
         if sample is None:
             continue
-        if data_cfg.p_withhold_prior > 0 and sample.prior is not None and rng.random() < data_cfg.p_withhold_prior:
-            sample = dataclasses.replace(sample, prior=NO_PRIOR)
-        discrete, continuous = world.symmetries(int(inst.obj_id))
-        sym = symmetry_transforms(discrete, continuous, model.radius_mm)
-        R0, t0 = noisy_pose(
-            sample.R_gt, sample.t_gt, rng, data_cfg.init_rot_sigma_deg, data_cfg.init_rot_max_deg, data_cfg.init_t_sigma
-        )
-        return sample, R0, t0, sym, float(inst.visib_fract), applied
+        return (*_finish_sample(world, sample, int(inst.obj_id), model, rng, data_cfg), float(inst.visib_fract), applied)
     return None
 
 
@@ -240,22 +256,26 @@ class EchoBase:
     radius_mm: float
 
 
-class EchoCache:
-    """Bounded LRU of echo bases by base index (one stream's: seed and settings fixed)."""
+class _Lru(Generic[V]):
+    """Bounded LRU by integer index, each value computed on its first request."""
 
     def __init__(self, size: int) -> None:
         self.size = size
-        self._bases: OrderedDict[int, EchoBase] = OrderedDict()
+        self._values: OrderedDict[int, V] = OrderedDict()
 
-    def get(self, index: int, compute: Callable[[], EchoBase]) -> EchoBase:
-        if index in self._bases:
-            self._bases.move_to_end(index)
-            return self._bases[index]
-        base = compute()
-        self._bases[index] = base
-        while len(self._bases) > self.size:
-            self._bases.popitem(last=False)
-        return base
+    def get(self, index: int, compute: Callable[[], V]) -> V:
+        if index in self._values:
+            self._values.move_to_end(index)
+            return self._values[index]
+        value = compute()
+        self._values[index] = value
+        while len(self._values) > self.size:
+            self._values.popitem(last=False)
+        return value
+
+
+class EchoCache(_Lru[EchoBase]):
+    """Bounded LRU of echo bases by base index (one stream's: seed and settings fixed)."""
 
 
 def _echo_base(
@@ -268,10 +288,7 @@ def _echo_base(
         frame = world.frame(base // data_cfg.frames_reuse + attempt * FALLBACK_STRIDE)
         for inst_index in _candidates(frame, rng, data_cfg.p_target, data_cfg.min_visible_px):
             inst = frame.instances[inst_index]
-            obs = Observation(
-                rgb=np.asarray(frame.rgb), depth_m=np.asarray(frame.depth_m, dtype=np.float32), K=np.asarray(frame.K),
-                mask=np.asarray(inst.mask_visib, dtype=bool), obj_id=int(inst.obj_id),
-            )
+            obs = _instance_observation(frame, inst)
             model = world.object_model(int(inst.obj_id))
             views = select_views(opposing_view_pairs(template_view_dirs(model)), rng, aug_cfg.p_view_single, data_cfg.n_template_pairs)
             aug = augment_observation(obs, inst.R_cam_obj, inst.t_cam_obj_mm, aug_cfg, rng)
@@ -313,14 +330,7 @@ def _echoed_sample(
     )
     if sample is None:  # unreachable: the base's observation gave a sample, and draws cannot empty it
         raise WaldoError(f"an echoed sample of object {obj_id} has no observed points; report this with the seed")
-    if data_cfg.p_withhold_prior > 0 and sample.prior is not None and rng.random() < data_cfg.p_withhold_prior:
-        sample = dataclasses.replace(sample, prior=NO_PRIOR)
-    discrete, continuous = world.symmetries(obj_id)
-    sym = symmetry_transforms(discrete, continuous, model.radius_mm)
-    R0, t0 = noisy_pose(
-        sample.R_gt, sample.t_gt, rng, data_cfg.init_rot_sigma_deg, data_cfg.init_rot_max_deg, data_cfg.init_t_sigma
-    )
-    return sample, R0, t0, sym, base.visib_fract, base.applied
+    return (*_finish_sample(world, sample, obj_id, model, rng, data_cfg), base.visib_fract, base.applied)
 
 
 def make_batch(
@@ -372,18 +382,10 @@ class _FrameCache:
 
     def __init__(self, world: TrainingWorld, size: int) -> None:
         self.world = world
-        self.size = size
-        self._frames: OrderedDict[int, Any] = OrderedDict()
+        self._frames: _Lru[Any] = _Lru(size)
 
     def frame(self, index: int) -> Any:
-        if index in self._frames:
-            self._frames.move_to_end(index)
-            return self._frames[index]
-        frame = self.world.frame(index)
-        self._frames[index] = frame
-        while len(self._frames) > self.size:
-            self._frames.popitem(last=False)
-        return frame
+        return self._frames.get(index, lambda: self.world.frame(index))
 
     def object_model(self, obj_id: int) -> ObjectModel:
         return self.world.object_model(obj_id)
