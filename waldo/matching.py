@@ -306,12 +306,13 @@ def dense_logits_under_poses(
 
 
 def observation_registrations(
-    obs: ObservedCloud, model: ObjectModel, config: WaldoConfig, rng: np.random.Generator
+    obs: ObservedCloud, model: ObjectModel, config: WaldoConfig, rng: np.random.Generator, overlap: bool = True
 ) -> list[RegistrationPrior] | None:
     """Every run of the registration prior of ``obs`` against the whole ``model``
     (``waldo.prior.registration_runs``, the config's recipe and run count), or None when the
     config's network reads no prior. The RANSAC seed is drawn from ``rng``; with
-    ``pipeline.stages="network_only"`` it is drawn and no run is made (an empty list)."""
+    ``pipeline.stages="network_only"`` it is drawn and no run is made (an empty list). overlap:
+    ``registration_runs``' ``overlap_icp``."""
     if not config.matcher.registration_prior:
         return None
     p = config.pipeline
@@ -323,17 +324,18 @@ def observation_registrations(
     if p.prior_normals == "pca":  # the camera sits at the origin of the camera frame: -centroid / radius here
         normals = fitted_normals(obs.points, -np.asarray(obs.centroid_mm, dtype=np.float64) / obs.radius_mm, p.prior_normal_radius)
     return registration_runs(
-        obs.points, normals, ref_pts, ref_nrm, p.prior_runs, seed, REGISTRATIONS[p.prior_registration], p.prior_stop_above
+        obs.points, normals, ref_pts, ref_nrm, p.prior_runs, seed, REGISTRATIONS[p.prior_registration], p.prior_stop_above,
+        overlap_icp=overlap,
     )
 
 
 def observation_prior(
-    obs: ObservedCloud, model: ObjectModel, config: WaldoConfig, rng: np.random.Generator
+    obs: ObservedCloud, model: ObjectModel, config: WaldoConfig, rng: np.random.Generator, overlap: bool = True
 ) -> RegistrationPrior | None:
     """The registration prior of ``obs`` against the whole ``model`` (``waldo.prior``): the best of
     ``observation_registrations``, ``NO_PRIOR`` when none registered or the prior is withheld
     (``pipeline.stages="network_only"``), None when the config's network reads none."""
-    runs = observation_registrations(obs, model, config, rng)
+    runs = observation_registrations(obs, model, config, rng, overlap)
     return None if runs is None else best_registration(runs)
 
 

@@ -154,6 +154,10 @@ class WaldoEstimator:
     random choice (point subsets, sampling, hypotheses) derives from (seed, scene, image,
     object), so results do not depend on the order instances are processed in.
     assignment_override: replaces the network's assignment (tests inject true correspondences).
+    overlap: each registration-prior run's ICP runs in a thread beside the next run's RANSAC
+    (``waldo.prior.registration_runs``' ``overlap_icp``). The estimates are the same bit for bit
+    either way; False runs the prior's stages one after the other (the timing reference of
+    ``bench.probes.overlap_probe``).
     """
 
     def __init__(
@@ -163,6 +167,7 @@ class WaldoEstimator:
         seed: int = 0,
         device: str = "cpu",
         assignment_override: AssignmentOverride | None = None,
+        overlap: bool = True,
     ) -> None:
         cfg = preset(config) if isinstance(config, str) else config
         self.net, self.config, self.weights_description = resolve_network(cfg, weights, seed)
@@ -171,6 +176,7 @@ class WaldoEstimator:
         self.seed = seed
         self.name = self.config.name
         self.assignment_override = assignment_override
+        self.overlap = overlap
         self._models: dict[tuple[int, str], PreparedModel] = {}
         # a network from a weights file is a reusable artefact: its template embeddings go to disk
         self._cache_embeddings = isinstance(weights, str | Path | None) and weights != "random"
@@ -270,7 +276,7 @@ class WaldoEstimator:
 
         def timed_prior() -> tuple[RegistrationPrior | None, float]:
             t1 = time.perf_counter()
-            return observation_prior(obs, model, cfg, rng), time.perf_counter() - t1
+            return observation_prior(obs, model, cfg, rng, self.overlap), time.perf_counter() - t1
 
         dev = self.device
         mdl = prepared.cloud
@@ -453,7 +459,7 @@ class WaldoEstimator:
     ) -> list[PoseEstimate] | NoEstimate:
         """``stages="prior_only"``: every registration run's pose, ranked by the fit score."""
         t0 = time.perf_counter()
-        runs = observation_registrations(obs, model, self.config, rng) or []
+        runs = observation_registrations(obs, model, self.config, rng, self.overlap) or []
         timings["prior"] = time.perf_counter() - t0
         if not runs:
             timings["total"] = time.perf_counter() - t_start

@@ -30,6 +30,7 @@ thread, so the same input gives the same prior.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -191,6 +192,7 @@ def registration_runs(
     seed: int = 0,
     settings: RegistrationSettings | None = None,
     stop_above: float = 1.0,
+    overlap_icp: bool = True,
 ) -> list[RegistrationPrior]:
     """Every one of ``runs`` FPFH-RANSAC registrations of the observed cloud to the model cloud,
     each refined by ICP and scored (``RegistrationPrior.fitness``), in run order; empty when a
@@ -202,7 +204,9 @@ def registration_runs(
     model_points / model_normals: (Nm, 3) model frame / radius (normals outwards). The model
     side's voxel grid and features are cached by the identity of ``model_points`` (pass the same
     array for the same object). settings: ``RegistrationSettings`` (default: its defaults).
-    Run ``r`` seeds Open3D's generator with ``seed * 7919 + r``.
+    Run ``r`` seeds Open3D's generator with ``seed * 7919 + r``. overlap_icp: when every run is
+    made, run ``r``'s ICP runs in a second thread beside run ``r + 1``'s RANSAC (the same runs, bit
+    for bit; False: one after the other, the timing reference).
     """
     s = settings or RegistrationSettings()
     import open3d as o3d
@@ -226,20 +230,35 @@ def registration_runs(
         else:
             icp_source, icp_target = obs_cloud, mdl_cloud
         checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(s.inlier_distance)]
-        for run in range(runs):
+
+        def refine(T0: np.ndarray) -> RegistrationPrior:
+            T, icp = point_to_plane_icp(icp_source, icp_target, T0, s.icp_distances, ICP_ITERATIONS)
+            score = float(icp.fitness) * max(0.0, 1.0 - float(icp.inlier_rmse) / s.icp_distances[-1])
+            # T maps observation -> model; inverted to the convention used everywhere: p_obs = R p_model + t
+            R, t = invert_rigid(T[:3, :3], T[:3, 3])
+            return RegistrationPrior(R=R, t=t, fitness=score, found=True)
+
+        def ransac(run: int) -> np.ndarray:
             o3d.utility.random.seed(int(seed * 7919 + run) % (2**31 - 1))
             res = reg.registration_ransac_based_on_feature_matching(
                 obs_cloud, mdl_cloud, obs_feat, mdl_feat, False, s.inlier_distance,
                 reg.TransformationEstimationPointToPoint(False), 3, checkers,
                 reg.RANSACConvergenceCriteria(s.ransac_iterations, RANSAC_CONFIDENCE),
             )
-            T, icp = point_to_plane_icp(icp_source, icp_target, res.transformation, s.icp_distances, ICP_ITERATIONS)
-            score = float(icp.fitness) * max(0.0, 1.0 - float(icp.inlier_rmse) / s.icp_distances[-1])
-            # T maps observation -> model; inverted to the convention used everywhere: p_obs = R p_model + t
-            R, t = invert_rigid(T[:3, :3], T[:3, 3])
-            out.append(RegistrationPrior(R=R, t=t, fitness=score, found=True))
-            if score > stop_above:  # confident enough: the later runs would rarely beat it
-                break
+            return np.asarray(res.transformation)
+
+        if stop_above < 1.0 or runs == 1 or not overlap_icp:  # with a stop, each score decides the next run
+            for run in range(runs):
+                out.append(refine(ransac(run)))
+                if out[-1].fitness > stop_above:  # confident enough: the later runs would rarely beat it
+                    break
+            return out
+        # Every run is made: run r's ICP (deterministic, no random draws; Open3D releases the GIL)
+        # overlaps run r + 1's RANSAC, which alone reads Open3D's global generator, so the runs are
+        # the serial loop's bit for bit and the prior's critical path loses the ICP stages.
+        with ThreadPoolExecutor(max_workers=1) as icp_pool:
+            jobs = [icp_pool.submit(refine, ransac(run)) for run in range(runs)]
+            out.extend(job.result() for job in jobs)
     return out
 
 

@@ -57,8 +57,9 @@ from bench.probes.val_tuning import SEED, _uar, compare
 from tasks.errors import TasksError
 from tasks.sweep.summary import paired_difference
 
-#: the two presets; any other candidate is ``[PRESET:]FIELD=VALUE[,FIELD=VALUE]`` of
-#: ``waldo.config.PipelineConfig`` (preset ``waldo`` when none is named), e.g. ``prior_runs=2``
+#: the two presets; any other candidate is ``[PRESET:]FIELD=VALUE[+FIELD=VALUE]`` of
+#: ``waldo.config.PipelineConfig``, or ``SECTION.FIELD=VALUE`` of another section (preset ``waldo``
+#: when none is named), e.g. ``prior_runs=2`` or ``dense_keep_within=0.9+matcher.dense_points=256``
 #: (``waldo`` refines every hypothesis: the baseline the preset's ``dense_keep_within`` was chosen against)
 CANDIDATES: dict[str, tuple[str, dict[str, Any]]] = {"sam6d": ("sam6d", {}), "waldo": ("waldo", {"pipeline.dense_keep_within": 0.0})}
 BASELINE = "waldo"
@@ -77,7 +78,8 @@ def candidate(name: str) -> tuple[str, dict[str, Any]]:
         key, eq, value = item.partition("=")
         if not eq or not key:
             raise TasksError(f"candidate {name!r}: expected sam6d, waldo or [PRESET:]FIELD=VALUE[+FIELD=VALUE]")
-        overrides[f"pipeline.{key}"] = yaml.safe_load(value)
+        # a bare field is the pipeline's; a dotted one names its section (matcher.dense_points)
+        overrides[key if "." in key else f"pipeline.{key}"] = yaml.safe_load(value)
     return (method or "waldo"), overrides
 
 
@@ -118,8 +120,8 @@ class Interleaved:
 
         original = matching.observation_registrations
 
-        def registrations(obs: Any, model: Any, config: Any, rng: Any) -> Any:
-            runs = original(obs, model, config, rng)
+        def registrations(obs: Any, model: Any, config: Any, rng: Any, *args: Any) -> Any:
+            runs = original(obs, model, config, rng, *args)
             if runs is not None:
                 name, key = self._current
                 self.prior_runs[name][key] = [float(r.fitness) for r in runs]

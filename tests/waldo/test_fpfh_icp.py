@@ -99,6 +99,18 @@ def test_same_seed_same_output_and_seed_matters(scene):
     assert not all(np.array_equal(x.t_cam_obj_mm, y.t_cam_obj_mm) for x, y in zip(a, other, strict=True))
 
 
+def test_icp_beside_the_next_ransac_gives_the_sequential_hypotheses(scene):
+    _, model, views = scene
+    obs = _observation(views[0], 0.6)
+    settings = FpfhIcpSettings(n_hypotheses=4, seed=5)
+    together = FpfhIcpEstimator(settings).estimate(obs, model)
+    apart = FpfhIcpEstimator(settings, overlap=False).estimate(obs, model)
+    assert isinstance(together, list) and len(together) == len(apart) == 4
+    for x, y in zip(together, apart, strict=True):
+        assert np.array_equal(x.R_cam_obj, y.R_cam_obj) and np.array_equal(x.t_cam_obj_mm, y.t_cam_obj_mm)
+        assert x.score == y.score
+
+
 def test_empty_or_invalid_input_gives_no_estimate(scene):
     _, model, views = scene
     rgb, depth, mask, _, _ = views[0]

@@ -108,6 +108,19 @@ def test_the_estimate_does_not_depend_on_torch_threads_and_leaves_them_as_they_w
         np.testing.assert_array_equal(x.t_cam_obj_mm, y.t_cam_obj_mm)
 
 
+@pytest.mark.parametrize("name", ["waldo", "waldo-nonet"])
+def test_the_priors_overlapped_icp_changes_no_estimate(box_scene, name):
+    out = {}
+    for overlap in (True, False):
+        est = WaldoEstimator(with_tiny_backbone(preset(name)), weights="random", seed=4, overlap=overlap)
+        out[overlap] = est.estimate(box_scene.observation, box_scene.model)
+    assert isinstance(out[True], list) and len(out[True]) == len(out[False])
+    for x, y in zip(out[True], out[False], strict=True):
+        np.testing.assert_array_equal(x.R_cam_obj, y.R_cam_obj)
+        np.testing.assert_array_equal(x.t_cam_obj_mm, y.t_cam_obj_mm)
+        assert x.score == y.score
+
+
 def test_tiny_empty_and_depthless_masks(box_scene, estimators):
     est = estimators["sam6d"]
     obs = box_scene.observation

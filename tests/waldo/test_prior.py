@@ -179,3 +179,18 @@ def test_the_runs_stop_after_the_first_confident_one(sample, box_scene):
     # a threshold of 0 stops after the first run that registered at all; registration_prior reads it too
     one = registration_prior(*args, runs=3, seed=4, stop_above=0.0)
     np.testing.assert_array_equal(one.R, full[0].R)
+
+
+def test_overlapping_each_runs_icp_with_the_next_ransac_changes_no_run(sample, box_scene):
+    from waldo.prior import registration_runs
+
+    ref_pts, ref_nrm = model_reference(box_scene.model)
+    args = (sample.obs.points, sample.obs.normals, ref_pts, ref_nrm)
+    for recipe in sorted(REGISTRATIONS):
+        together = registration_runs(*args, runs=4, seed=9, settings=REGISTRATIONS[recipe])
+        apart = registration_runs(*args, runs=4, seed=9, settings=REGISTRATIONS[recipe], overlap_icp=False)
+        assert len(together) == len(apart) == 4
+        for a, b in zip(together, apart, strict=True):
+            np.testing.assert_array_equal(a.R, b.R)
+            np.testing.assert_array_equal(a.t, b.t)
+            assert a.fitness == b.fitness

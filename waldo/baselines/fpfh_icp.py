@@ -41,6 +41,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -177,13 +178,15 @@ class FpfhIcpEstimator:
     Implements ``waldo.types.Estimator`` under the name ``"fpfh-icp"``. Needs no training and no
     templates beyond ``ObjectModel.points_mm`` / ``normals``. Model-side clouds and features are
     cached per object (keyed by ``obj_id`` and a digest of the points, normals and diameter)
-    since they do not depend on the scene.
+    since they do not depend on the scene. overlap: each hypothesis's ICP runs in a thread beside
+    the next one's RANSAC (the same estimates bit for bit; False: one after the other).
     """
 
     name = "fpfh-icp"
 
-    def __init__(self, settings: FpfhIcpSettings | None = None) -> None:
+    def __init__(self, settings: FpfhIcpSettings | None = None, overlap: bool = True) -> None:
         self.settings = settings or FpfhIcpSettings()
+        self.overlap = overlap
         self._model_cache: dict[tuple[int, str], tuple] = {}
 
     def _model_clouds(self, model: ObjectModel) -> tuple:
@@ -260,29 +263,42 @@ class FpfhIcpEstimator:
         point_to_plane = _reg.TransformationEstimationPointToPlane()
         fine_distance = s.icp_distances_vox[-1] * voxel
 
-        timings["ransac"] = 0.0
-        timings["icp"] = 0.0
-        hypotheses: list[tuple[float, np.ndarray]] = []
-        for h in range(s.n_hypotheses):
+        def refine(T_obj_cam: np.ndarray) -> tuple[float, np.ndarray, float]:
             t0 = time.perf_counter()
-            # Open3D takes a C int: fold (seed, hypothesis) into [0, 2^31 - 1)
-            o3d.utility.random.seed((int(s.seed) * 1000 + h) % (2**31 - 1))
-            # source = observation, target = model: the result maps camera points into the model frame.
-            coarse = _reg.registration_ransac_based_on_feature_matching(
-                obs_down, model_down, obs_feat, model_feat, s.mutual_filter, ransac_distance,
-                _reg.TransformationEstimationPointToPoint(False), 3, checkers, criteria,
-            )
-            timings["ransac"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            T_obj_cam = np.asarray(coarse.transformation)
             for distance_vox in s.icp_distances_vox:
                 result = _reg.registration_icp(
                     obs_icp, model_full, distance_vox * voxel, T_obj_cam, point_to_plane, icp_criteria
                 )
                 T_obj_cam = np.asarray(result.transformation)
-            timings["icp"] += time.perf_counter() - t0
             score = float(result.fitness) * max(0.0, 1.0 - float(result.inlier_rmse) / fine_distance)
-            hypotheses.append((score, T_obj_cam.copy()))
+            return score, T_obj_cam.copy(), time.perf_counter() - t0
+
+        timings["ransac"] = 0.0
+        refined: list[Future[tuple[float, np.ndarray, float]]] = []
+        # With ``overlap``, hypothesis h's ICP (deterministic, no random draws) runs in a thread beside
+        # hypothesis h + 1's RANSAC, which alone reads Open3D's global generator: the same hypotheses
+        # bit for bit, as the registration prior does (waldo.prior.registration_runs).
+        with ThreadPoolExecutor(max_workers=1) as icp_pool:
+            for h in range(s.n_hypotheses):
+                t0 = time.perf_counter()
+                # Open3D takes a C int: fold (seed, hypothesis) into [0, 2^31 - 1)
+                o3d.utility.random.seed((int(s.seed) * 1000 + h) % (2**31 - 1))
+                # source = observation, target = model: the result maps camera points into the model frame.
+                coarse = _reg.registration_ransac_based_on_feature_matching(
+                    obs_down, model_down, obs_feat, model_feat, s.mutual_filter, ransac_distance,
+                    _reg.TransformationEstimationPointToPoint(False), 3, checkers, criteria,
+                )
+                timings["ransac"] += time.perf_counter() - t0
+                T0 = np.asarray(coarse.transformation)
+                if self.overlap:
+                    refined.append(icp_pool.submit(refine, T0))
+                else:
+                    done: Future[tuple[float, np.ndarray, float]] = Future()
+                    done.set_result(refine(T0))
+                    refined.append(done)
+            runs = [job.result() for job in refined]
+        timings["icp"] = sum(r[2] for r in runs)  # summed over hypotheses; overlapped with RANSAC when overlap is on
+        hypotheses: list[tuple[float, np.ndarray]] = [(score, T) for score, T, _ in runs]
 
         timings["total"] = time.perf_counter() - t_start
         hypotheses.sort(key=lambda item: -item[0])
