@@ -212,6 +212,12 @@ class PipelineConfig:
     # the paper's check has no tokens (validation: docs/design-decisions.md, "The occlusion tokens
     # in the depth check").
     consistency_tokens: float = 0.0
+    # The background tokens in Eq. 3 of the fit score: each observed point weighs (1 - w) + w x its
+    # P(foreground) from the first coarse pass's tokens, so that points the network reads as not
+    # the object (a dilated or wrong mask) count less in every fit comparison of the instance.
+    # 0 (off): every observed point counts alike, as in the paper's Eq. 3 (validation:
+    # docs/design-decisions.md, "The background tokens in the fit score").
+    fit_token_weights: float = 0.0
     # Depth refinement (the waldo-icp preset; BOP's depth-refinement track, waldo.depth_refinement):
     # point-to-plane ICP of the observed cloud onto the model from each final pose, then the ranking.
     depth_refinement: bool = False
@@ -449,6 +455,11 @@ def _validate(config: WaldoConfig) -> None:
         raise WaldoError(
             f"pipeline.consistency_tokens={p.consistency_tokens!r} must be in [0, 1] (the weight of an occluded "
             "point the network sees as visible; 0: occluded points are neutral)"
+        )
+    if not (math.isfinite(p.fit_token_weights) and 0.0 <= p.fit_token_weights <= 1.0):
+        raise WaldoError(
+            f"pipeline.fit_token_weights={p.fit_token_weights!r} must be in [0, 1] (how much an observed point's "
+            "weight in Eq. 3 follows its P(foreground); 0: every point alike)"
         )
     if not 0.0 <= p.dense_keep_within <= 1.0:
         raise WaldoError(f"pipeline.dense_keep_within={p.dense_keep_within!r} must be in [0, 1] (a share of the best fit; 0: refine all)")

@@ -48,15 +48,18 @@ def eq3_scores(
     pts_m: torch.Tensor,
     fg_o: torch.Tensor | None = None,
     tree: cKDTree | None = None,
+    weights_o: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Eq. 3: s = N / sum_i min_j |R p_m_j + t - p_o_i| over the (foreground) observed coarse points.
 
     R (H, 3, 3), t (H, 3), pts_o (No, 3), pts_m (Nm, 3), fg_o (No,) bool (None = all); ``tree``:
-    a prebuilt ``cKDTree`` of ``pts_m`` (built here when None). Returns (H,).
+    a prebuilt ``cKDTree`` of ``pts_m`` (built here when None). weights_o (No,) >= 0 or None: a
+    weighted Eq. 3, sum_i w_i / sum_i w_i d_i (None: every point alike). Returns (H,).
     (The paper prints R(p_m - t); p_obs = R p_m + t is the pose convention used everywhere here.)
     """
     if fg_o is not None and fg_o.any():
         pts_o = pts_o[fg_o]
+        weights_o = None if weights_o is None else weights_o[fg_o]
     # distances are rigid-invariant: move the observed points into the model frame instead and
     # query one k-d tree of the model points (far cheaper than H dense distance matrices)
     in_model = ((pts_o[None] - t[:, None]) @ R).reshape(-1, 3)  # rows of R^T (p - t)
@@ -64,6 +67,9 @@ def eq3_scores(
     # as many query threads as torch may use (1 in sweep workers, which share the cores)
     d, _ = tree.query(in_model.double().numpy(), k=1, workers=torch.get_num_threads())
     d = torch.as_tensor(d, dtype=R.dtype).view(len(R), -1)
+    if weights_o is not None:
+        w = weights_o.to(d.dtype)
+        return w.sum() / (d * w[None]).sum(dim=1).clamp_min(1e-9)
     return pts_o.shape[0] / d.sum(dim=1).clamp_min(1e-9)
 
 

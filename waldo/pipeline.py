@@ -336,6 +336,11 @@ class WaldoEstimator:
         t0 = time.perf_counter()
         coarse = coarse_pass(prior)
         timings["coarse"] = time.perf_counter() - t0
+        if p.fit_token_weights > 0:  # every fit from here on weighs the observed points by the first pass's P(foreground)
+            fg_o, _ = visibility_from_coarse(
+                coarse, obs.points[obs_ci], mdl.points[mdl_ci], obs.points, mdl.points, p.interpolation_k
+            )
+            fit.obs_weights = (1.0 - p.fit_token_weights) + p.fit_token_weights * fg_o
 
         t0 = time.perf_counter()
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))

@@ -115,7 +115,8 @@ class PoseFit:
     model_normals (Nm, 3): the same cloud in mm for the depth check. depth_m, K, mask: the
     observation (``depth_consistency``); tolerance_mm: ``consistency_tolerance_mm(diameter)``.
     Eq. 3 is N / sum of distances in radius units, so the score is comparable across poses of one
-    instance, not across instances.
+    instance, not across instances. ``obs_weights`` (No,) or None: Eq. 3 weighted per observed
+    point (``waldo.hypotheses.eq3_scores``' ``weights_o``).
     """
 
     def __init__(
@@ -133,6 +134,7 @@ class PoseFit:
         tolerance_mm: float,
         with_depth: bool = True,
         behind_weights: np.ndarray | None = None,
+        obs_weights: np.ndarray | None = None,
     ) -> None:
         self.obs_points, self.model_points, self.tree = obs_points, model_points, tree
         self.model_points_mm, self.model_normals = model_points_mm, model_normals
@@ -140,6 +142,7 @@ class PoseFit:
         self.depth_m, self.K, self.mask, self.tolerance_mm = depth_m, K, mask, tolerance_mm
         self.with_depth = with_depth
         self.behind_weights = behind_weights  # depth_consistency's: the occlusion tokens' vote, or None
+        self.obs_weights = obs_weights  # (No,) weights of the observed points in Eq. 3 (the background tokens'), or None
 
     def to_normalised(self, R_cam_obj: np.ndarray, t_cam_obj_mm: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(H, 3, 3), (H, 3) camera-frame poses (mm) as float32 tensors in the normalised frame."""
@@ -166,7 +169,8 @@ class PoseFit:
         from waldo.hypotheses import eq3_scores
 
         R_c, t_c = R.float().cpu(), t.float().cpu()
-        score = eq3_scores(R_c, t_c, self.obs_points, self.model_points, tree=self.tree)
+        w = None if self.obs_weights is None else torch.as_tensor(np.asarray(self.obs_weights, dtype=np.float32))
+        score = eq3_scores(R_c, t_c, self.obs_points, self.model_points, tree=self.tree, weights_o=w)
         if self.with_depth:
             c = self.consistency(R_c, t_c) if consistency is None else consistency
             score = score * torch.as_tensor(c, dtype=score.dtype) ** 2

@@ -20,6 +20,7 @@ targets)::
     nice -n 10 python -m bench.probes.val_tuning --dataset runs/val_tune --grid fpfh-icp
     nice -n 10 python -m bench.probes.val_tuning --dataset runs/val_tune --grid prior
     nice -n 10 python -m bench.probes.val_tuning --dataset runs/val_tune --grid tokens
+    nice -n 10 python -m bench.probes.val_tuning --dataset runs/val_tune --grid fit-tokens [--masks noisy]
 
 Each candidate's per-instance scores are kept in ``--out`` (default
 ``<dataset>/val_tuning_<grid>.json``), so an interrupted run resumes and a rerun only prints.
@@ -86,12 +87,23 @@ TOKENS_GRID: tuple[tuple[str, dict[str, Any]], ...] = (
     ("consistency_tokens=1", {"pipeline.consistency_tokens": 1.0}),
 )
 
+#: the background tokens in Eq. 3 of the fit score (``pipeline.fit_token_weights``), from the waldo
+#: preset as it is (0: every observed point alike); run with ``--masks noisy`` too, where they matter
+FIT_TOKENS_GRID: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("default", {}),
+    ("fit_token_weights=0.5", {"pipeline.fit_token_weights": 0.5}),
+    ("fit_token_weights=1", {"pipeline.fit_token_weights": 1.0}),
+)
+
 #: grid name -> (method, the settings its candidates start from, the candidates)
 GRIDS: dict[str, tuple[str, dict[str, Any], tuple[tuple[str, dict[str, Any]], ...]]] = {
     "fpfh-icp": ("fpfh-icp", FPFH_ICP_START, FPFH_ICP_GRID),
     "prior": ("waldo", PRIOR_START, PRIOR_GRID),
     "tokens": ("waldo", {}, TOKENS_GRID),
+    "fit-tokens": ("waldo", {}, FIT_TOKENS_GRID),
 }
+#: the mask noise severity of ``--masks noisy`` (``waldo.mask_noise.corrupt_mask``, the sensor tracks' level)
+NOISY_MASK_LEVEL = 0.5
 
 
 def build_candidate(method: str, overrides: dict[str, Any], start: dict[str, Any] | None = None) -> Any:
@@ -110,9 +122,11 @@ def build_candidate(method: str, overrides: dict[str, Any], start: dict[str, Any
     return WaldoEstimator(preset(method).replace(**{**base, **overrides}), seed=SEED)
 
 
-def evaluate(dataset_dir: Path, estimator: Any, desc: str) -> dict[str, Any]:
+def evaluate(dataset_dir: Path, estimator: Any, desc: str, masks: str = "gt") -> dict[str, Any]:
     """Per-instance correctness (share of BOP thresholds passed) and decile of every occlusion
-    target, keyed ``scene/image/gt``, with the candidate's UAR as ``waldo-bench ablate`` reports it."""
+    target, keyed ``scene/image/gt``, with the candidate's UAR as ``waldo-bench ablate`` reports it.
+    masks: "gt" or "noisy" (each target's mask corrupted at ``NOISY_MASK_LEVEL``, the same for
+    every candidate)."""
     from sim_scenes.bop import BopDataset
     from tasks.evaluation.estimate import estimate_dataset
     from tasks.scoring import score_poses
@@ -121,7 +135,10 @@ def evaluate(dataset_dir: Path, estimator: Any, desc: str) -> dict[str, Any]:
     dataset = BopDataset(dataset_dir)
     images = dataset_images(dataset, "occlusion")
     models = load_scoring_models(dataset, {g.obj_id for im in images for g in im.gts})
-    run = estimate_dataset(dataset, estimator, targets="occlusion", seed=SEED, progress=sys.stderr.isatty(), desc=desc)
+    run = estimate_dataset(
+        dataset, estimator, targets="occlusion", masks=masks, noise_level=NOISY_MASK_LEVEL, seed=SEED,
+        progress=sys.stderr.isatty(), desc=desc,
+    )
     scores = score_poses(images, run.rows, models, preset="occlusion")
     return {
         "uar": scores.uar,
@@ -172,9 +189,11 @@ def markdown(rows: Sequence[dict[str, Any]], grid: str) -> str:
 
 
 def run_grid(
-    dataset_dir: Path, grid: str, out: Path, build: Callable[[str, dict[str, Any], dict[str, Any]], Any] = build_candidate
+    dataset_dir: Path, grid: str, out: Path, build: Callable[[str, dict[str, Any], dict[str, Any]], Any] = build_candidate,
+    masks: str = "gt",
 ) -> str:
-    """Evaluate every candidate of ``grid`` not yet in ``out`` (storing it there) and return the table."""
+    """Evaluate every candidate of ``grid`` not yet in ``out`` (storing it there) and return the table;
+    ``masks``: ``evaluate``'s."""
     from tasks.evaluation.splits import targets_in_test_split
 
     found = targets_in_test_split(dataset_dir)
@@ -188,7 +207,8 @@ def run_grid(
     for name, overrides in candidates:
         if name in results and results[name].get("overrides") == _jsonable(overrides):
             continue
-        results[name] = {"overrides": _jsonable(overrides), **evaluate(dataset_dir, build(method, overrides, start), f"{grid} {name}")}
+        estimator = build(method, overrides, start)
+        results[name] = {"overrides": _jsonable(overrides), **evaluate(dataset_dir, estimator, f"{grid} {name}", masks)}
         out.write_text(json.dumps(results))  # after every candidate, so an interrupted run resumes
     return markdown(compare(results, [name for name, _ in candidates]), grid)
 
@@ -201,9 +221,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path, required=True, help="validation BOP dataset (waldo-bench scenes --split val)")
     parser.add_argument("--grid", choices=sorted(GRIDS), required=True)
-    parser.add_argument("--out", type=Path, help="per-instance results (default <dataset>/val_tuning_<grid>.json)")
+    parser.add_argument("--masks", choices=("gt", "noisy"), default="gt",
+                        help=f"ground-truth masks, or each corrupted at severity {NOISY_MASK_LEVEL} (default gt)")
+    parser.add_argument("--out", type=Path, help="per-instance results (default <dataset>/val_tuning_<grid>[_noisy].json)")
     args = parser.parse_args(argv)
-    print(run_grid(args.dataset, args.grid, args.out or args.dataset / f"val_tuning_{args.grid}.json"))
+    suffix = "" if args.masks == "gt" else f"_{args.masks}"
+    print(run_grid(args.dataset, args.grid, args.out or args.dataset / f"val_tuning_{args.grid}{suffix}.json", masks=args.masks))
     return 0
 
 

@@ -116,3 +116,16 @@ def test_best_fitting_keeps_the_k_poses_that_fit_best_across_the_pooled_sets():
         best_fitting([a], pooled_fits[:2], 0)
     with pytest.raises(ValueError, match="one fit per pooled hypothesis"):
         best_fitting([a, b], pooled_fits[:3], 2)
+
+
+def test_weighted_eq3_counts_each_point_by_its_weight():
+    gen = torch.Generator().manual_seed(3)
+    model = torch.rand(200, 3, generator=gen)
+    observed = torch.cat([model[:50] + 0.01, torch.full((5, 3), 3.0)])  # 50 on the surface, 5 far off
+    R, t = torch.eye(3)[None], torch.zeros(1, 3)
+    plain = eq3_scores(R, t, observed, model)
+    torch.testing.assert_close(eq3_scores(R, t, observed, model, weights_o=torch.full((55,), 0.3)), plain)
+    # weight 0 on the far points: the fit of the on-surface points alone, far above the plain one
+    on_only = torch.cat([torch.ones(50), torch.zeros(5)])
+    torch.testing.assert_close(eq3_scores(R, t, observed, model, weights_o=on_only), eq3_scores(R, t, observed[:50], model))
+    assert eq3_scores(R, t, observed, model, weights_o=on_only) > 5 * plain

@@ -511,3 +511,29 @@ def test_consistency_tokens_make_the_depth_check_read_the_occlusion_tokens(box_s
     with pytest.raises(WaldoError, match="consistency_tokens"):
         preset("waldo").replace(**{"pipeline.consistency_tokens": 2.0})
     assert preset("waldo").pipeline.consistency_tokens == 0.0 and preset("sam6d").pipeline.consistency_tokens == 0.0
+
+
+def test_fit_token_weights_weigh_the_observed_points_of_every_later_fit(box_scene, monkeypatch):
+    """With ``fit_token_weights`` every fit after the first coarse pass weighs the observed points
+    by (1 - w) + w x P(foreground) of that pass; at 0 (both presets) every point counts alike."""
+    import waldo.verification as verification
+
+    seen = []
+    original = verification.PoseFit.__call__
+
+    def recording(self, *args, **kwargs):
+        seen.append(None if self.obs_weights is None else np.array(self.obs_weights))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(verification.PoseFit, "__call__", recording)
+    cfg = with_tiny_backbone(preset("waldo"))
+    WaldoEstimator(cfg, weights="random", seed=4).estimate(box_scene.observation, box_scene.model)
+    assert seen and all(w is None for w in seen)
+    seen.clear()
+    est = WaldoEstimator(cfg.replace(**{"pipeline.fit_token_weights": 0.5}), weights="random", seed=4)
+    assert isinstance(est.estimate(box_scene.observation, box_scene.model), list)
+    assert seen and all(w is not None for w in seen)
+    assert all(w.shape == seen[0].shape and 0.5 <= w.min() and w.max() <= 1.0 for w in seen)
+    with pytest.raises(WaldoError, match="fit_token_weights"):
+        preset("waldo").replace(**{"pipeline.fit_token_weights": -0.1})
+    assert preset("waldo").pipeline.fit_token_weights == 0.0 and preset("sam6d").pipeline.fit_token_weights == 0.0
