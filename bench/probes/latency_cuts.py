@@ -120,8 +120,8 @@ class Interleaved:
 
         original = matching.observation_registrations
 
-        def registrations(obs: Any, model: Any, config: Any, rng: Any, *args: Any) -> Any:
-            runs = original(obs, model, config, rng, *args)
+        def registrations(obs: Any, model: Any, config: Any, rng: Any, overlap: bool = True) -> Any:
+            runs = original(obs, model, config, rng, overlap)
             if runs is not None:
                 name, key = self._current
                 self.prior_runs[name][key] = [float(r.fitness) for r in runs]
