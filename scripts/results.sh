@@ -13,7 +13,9 @@ $wb scenes --out runs/eval_unseen --deciles all --count 30 --seed 2026
 $wb ablate --dataset runs/eval_unseen --methods waldo,sam6d,fpfh-icp --ablation-per-decile 5 --out results/ablation.json \
   --record waldo/weights/waldo.json --record waldo/weights/sam6d.json --record waldo/weights/waldo_noaug.json \
   --dataset-note "waldo-bench scenes --out runs/eval_unseen --deciles all --count 30 --seed 2026 (unseen test-split objects, ground-truth visible masks; 300 images, one occlusion target each)"
-$wb bench methods --methods waldo,sam6d,fpfh-icp,vit-ransac,waldo-icp --dataset runs/eval_unseen --per-decile 10 --md results/bench.md
+# every row of the methods table with its latency on an idle host, each method in its own process
+$wb bench methods --methods waldo,sam6d,fpfh-icp,fpfh-icp+verify,waldo-nonet,waldo-noprior,vit-ransac,waldo-icp \
+  --dataset runs/eval_unseen --per-decile 10 --md results/bench.md
 # the methods table: what waldo's network earns (waldo without its network, without its prior, the
 # classical baseline with and without waldo's verification), 2 seeds x 300 occlusion targets, paired
 for seed in 2026 2027; do
