@@ -30,9 +30,10 @@ thread, so the same input gives the same prior.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -45,8 +46,12 @@ from waldo.types import ObjectModel
 
 __all__ = [
     "FPFH_ICP_REGISTRATION", "NO_PRIOR", "PRIOR_DIM", "REGISTRATIONS", "RegistrationPrior", "RegistrationSettings", "model_reference",
-    "best_registration", "point_to_plane_icp", "reference_cloud", "registration_prior", "registration_runs", "prior_features",
+    "best_registration", "pipelined_runs", "point_to_plane_icp", "reference_cloud", "registration_prior", "registration_runs",
+    "prior_features",
 ]
+
+_Guess = TypeVar("_Guess")  # a RANSAC result
+_Run = TypeVar("_Run")  # its refinement
 
 #: Fourier frequencies (cycles per radius) of the coordinate features: 0.25 resolves the object's
 #: halves, 4 resolves ~0.1 radius, finer than the 0.2-radius coarse correspondence tolerance.
@@ -247,19 +252,28 @@ def registration_runs(
             )
             return np.asarray(res.transformation)
 
-        if stop_above < 1.0 or runs == 1 or not overlap_icp:  # with a stop, each score decides the next run
-            for run in range(runs):
-                out.append(refine(ransac(run)))
-                if out[-1].fitness > stop_above:  # confident enough: the later runs would rarely beat it
-                    break
-            return out
-        # Every run is made: run r's ICP (deterministic, no random draws; Open3D releases the GIL)
-        # overlaps run r + 1's RANSAC, which alone reads Open3D's global generator, so the runs are
-        # the serial loop's bit for bit and the prior's critical path loses the ICP stages.
-        with ThreadPoolExecutor(max_workers=1) as icp_pool:
-            jobs = [icp_pool.submit(refine, ransac(run)) for run in range(runs)]
-            out.extend(job.result() for job in jobs)
+        if stop_above >= 1.0:  # every run is made
+            return pipelined_runs(ransac, refine, runs, overlap_icp)
+        for run in range(runs):  # with a stop, each run's score decides whether the next one runs
+            out.append(refine(ransac(run)))
+            if out[-1].fitness > stop_above:  # confident enough: the later runs would rarely beat it
+                break
     return out
+
+
+def pipelined_runs(
+    ransac: Callable[[int], _Guess], refine: Callable[[_Guess], _Run], runs: int, overlap: bool = True
+) -> list[_Run]:
+    """``[refine(ransac(r)) for r in range(runs)]``; with ``overlap``, run r's ``refine`` goes to a
+    second thread while run r + 1's ``ransac`` draws. ``refine`` (ICP: deterministic, no random
+    draws; Open3D releases the GIL) must not touch Open3D's global generator, which ``ransac`` alone
+    reads, always from this thread and in run order: so the runs are the serial loop's bit for bit.
+    The registration prior's runs and fpfh-icp's hypotheses both go through here."""
+    if not overlap:
+        return [refine(ransac(run)) for run in range(runs)]
+    with ThreadPoolExecutor(max_workers=1) as icp_pool:
+        jobs = [icp_pool.submit(refine, ransac(run)) for run in range(runs)]  # ransac(run) here, in order
+        return [job.result() for job in jobs]
 
 
 def best_registration(runs: list[RegistrationPrior]) -> RegistrationPrior:

@@ -41,7 +41,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,6 +49,7 @@ import open3d as o3d
 from waldo.descriptors import open3d_threads
 from waldo.errors import ModelError, ObservationError
 from waldo.observation import process_observation
+from waldo.prior import pipelined_runs
 from waldo.types import NoEstimate, ObjectModel, Observation, PoseEstimate
 
 __all__ = ["FpfhIcpSettings", "FpfhIcpEstimator"]
@@ -273,30 +273,22 @@ class FpfhIcpEstimator:
             score = float(result.fitness) * max(0.0, 1.0 - float(result.inlier_rmse) / fine_distance)
             return score, T_obj_cam.copy(), time.perf_counter() - t0
 
+        def ransac(h: int) -> np.ndarray:
+            t0 = time.perf_counter()
+            # Open3D takes a C int: fold (seed, hypothesis) into [0, 2^31 - 1)
+            o3d.utility.random.seed((int(s.seed) * 1000 + h) % (2**31 - 1))
+            # source = observation, target = model: the result maps camera points into the model frame.
+            coarse = _reg.registration_ransac_based_on_feature_matching(
+                obs_down, model_down, obs_feat, model_feat, s.mutual_filter, ransac_distance,
+                _reg.TransformationEstimationPointToPoint(False), 3, checkers, criteria,
+            )
+            timings["ransac"] += time.perf_counter() - t0
+            return np.asarray(coarse.transformation)
+
         timings["ransac"] = 0.0
-        refined: list[Future[tuple[float, np.ndarray, float]]] = []
-        # With ``overlap``, hypothesis h's ICP (deterministic, no random draws) runs in a thread beside
-        # hypothesis h + 1's RANSAC, which alone reads Open3D's global generator: the same hypotheses
-        # bit for bit, as the registration prior does (waldo.prior.registration_runs).
-        with ThreadPoolExecutor(max_workers=1) as icp_pool:
-            for h in range(s.n_hypotheses):
-                t0 = time.perf_counter()
-                # Open3D takes a C int: fold (seed, hypothesis) into [0, 2^31 - 1)
-                o3d.utility.random.seed((int(s.seed) * 1000 + h) % (2**31 - 1))
-                # source = observation, target = model: the result maps camera points into the model frame.
-                coarse = _reg.registration_ransac_based_on_feature_matching(
-                    obs_down, model_down, obs_feat, model_feat, s.mutual_filter, ransac_distance,
-                    _reg.TransformationEstimationPointToPoint(False), 3, checkers, criteria,
-                )
-                timings["ransac"] += time.perf_counter() - t0
-                T0 = np.asarray(coarse.transformation)
-                if self.overlap:
-                    refined.append(icp_pool.submit(refine, T0))
-                else:
-                    done: Future[tuple[float, np.ndarray, float]] = Future()
-                    done.set_result(refine(T0))
-                    refined.append(done)
-            runs = [job.result() for job in refined]
+        # with ``overlap``, hypothesis h's ICP runs beside hypothesis h + 1's RANSAC, the same
+        # hypotheses bit for bit (waldo.prior.pipelined_runs, as the registration prior's runs)
+        runs = pipelined_runs(ransac, refine, s.n_hypotheses, self.overlap)
         timings["icp"] = sum(r[2] for r in runs)  # summed over hypotheses; overlapped with RANSAC when overlap is on
         hypotheses: list[tuple[float, np.ndarray]] = [(score, T) for score, T, _ in runs]
 
